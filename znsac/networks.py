@@ -1,0 +1,172 @@
+"""Stacked networks: K independent agents' actors and critics as one batched computation.
+
+Every network here holds the weights of ``K`` independent agents stacked along a leading
+dimension, and maps inputs of shape ``(K, B, in)`` to outputs of shape ``(K, B, out)`` with one
+``torch.baddbmm`` per layer. ``K = 1`` is the ordinary single agent. Agent ``k`` is initialised
+from its own ``torch.Generator`` only, in the same order whatever ``K`` is, so that agent ``k`` of
+a stack and a ``K = 1`` network built from the same seed hold identical weights, and (since every
+loss is summed over agents and Adam is element-wise) train identically.
+
+Layer initialisation follows ``torch.nn.Linear``'s default: weights and biases uniform in
+``[-1/sqrt(fan_in), 1/sqrt(fan_in)]``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from znsac.equations import standard_normal_like
+
+#: The Gaussian actor's log-std is clamped to this range (rlkit's SAC, which made D4RL's
+#: behaviour policies, and most SAC implementations use [-20, 2]).
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+
+def make_generators(seeds: Sequence[int], device: str | torch.device = "cpu") -> list[torch.Generator]:
+    """One seeded ``torch.Generator`` per agent, on ``device``."""
+    gens = []
+    for seed in seeds:
+        g = torch.Generator(device=device)
+        g.manual_seed(int(seed))
+        gens.append(g)
+    return gens
+
+
+class StackedLinear(nn.Module):
+    """``K`` independent linear layers: ``y[k] = x[k] @ W[k] + b[k]``.
+
+    Args:
+      generators: one generator per stacked member, used only for the initialisation.
+      in_features, out_features: layer sizes.
+
+    Shapes: weight ``(K, in, out)``, bias ``(K, 1, out)``; input ``(K, B, in)``, output ``(K, B, out)``.
+    """
+
+    def __init__(self, generators: Sequence[torch.Generator], in_features: int, out_features: int):
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_features)
+        device = generators[0].device
+        weights, biases = [], []
+        for g in generators:
+            weights.append((torch.rand(in_features, out_features, generator=g, device=device) * 2 - 1) * bound)
+            biases.append((torch.rand(1, out_features, generator=g, device=device) * 2 - 1) * bound)
+        self.weight = nn.Parameter(torch.stack(weights))
+        self.bias = nn.Parameter(torch.stack(biases))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class StackedMLP(nn.Module):
+    """ReLU MLP of ``StackedLinear`` layers (no activation after the last)."""
+
+    def __init__(self, generators: Sequence[torch.Generator], sizes: Sequence[int]):
+        super().__init__()
+        self.layers = nn.ModuleList(
+            StackedLinear(generators, n_in, n_out) for n_in, n_out in zip(sizes[:-1], sizes[1:])
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            if i < len(self.layers) - 1:
+                x = torch.relu(x)
+        return x
+
+
+class DeterministicActor(nn.Module):
+    """TD3-BC's actor: 2 x 256 ReLU, output ``max_action * tanh``.
+
+    ``forward(obs (K, B, obs_dim)) -> action (K, B, act_dim)``.
+    """
+
+    def __init__(self, generators, obs_dim: int, act_dim: int, hidden: Sequence[int] = (256, 256),
+                 max_action: float = 1.0):
+        super().__init__()
+        self.max_action = float(max_action)
+        self.net = StackedMLP(generators, [obs_dim, *hidden, act_dim])
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.max_action * torch.tanh(self.net(obs))
+
+
+def tanh_gaussian_log_prob(pre_tanh: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """Log-density of ``a = tanh(u)``, ``u ~ N(mean, exp(log_std)^2)``, summed over action dims.
+
+    log pi(a|s) = sum_j [ log N(u_j; mean_j, std_j) - log(1 - tanh(u_j)^2) ], with the
+    numerically stable ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))`` (SAC, Appendix C).
+
+    Args:
+      pre_tanh, mean, log_std: ``(..., A)``.
+    Returns:
+      ``(...)``: the log-probability of the squashed action (before any ``max_action`` scaling).
+    """
+    z = (pre_tanh - mean) * torch.exp(-log_std)
+    gauss = -0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+    correction = 2.0 * (math.log(2.0) - pre_tanh - nn.functional.softplus(-2.0 * pre_tanh))
+    return (gauss - correction).sum(-1)
+
+
+class TanhGaussianActor(nn.Module):
+    """SAC's actor: 2 x 256 ReLU trunk, mean and log-std heads, ``tanh`` squashing.
+
+    The two heads are one output layer of ``2 * act_dim`` units, split in halves; log-std is
+    clamped to ``[LOG_STD_MIN, LOG_STD_MAX]``.
+    """
+
+    def __init__(self, generators, obs_dim: int, act_dim: int, hidden: Sequence[int] = (256, 256),
+                 max_action: float = 1.0):
+        super().__init__()
+        self.max_action = float(max_action)
+        self.act_dim = act_dim
+        self.net = StackedMLP(generators, [obs_dim, *hidden, 2 * act_dim])
+
+    def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and clamped log-std of the pre-tanh Gaussian, each ``(K, B, A)``."""
+        out = self.net(obs)
+        mean, log_std = out[..., : self.act_dim], out[..., self.act_dim:]
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def forward(self, obs: torch.Tensor, generator=None, deterministic: bool = False):
+        """Sample with the reparameterisation trick.
+
+        Args:
+          obs: ``(K, B, obs_dim)``.
+          generator: a generator or one per agent (see ``standard_normal_like``).
+          deterministic: act with ``tanh(mean)``; the log-probability is then that of the mean.
+        Returns:
+          ``(action (K, B, A), log_prob (K, B))``.
+        """
+        mean, log_std = self.distribution(obs)
+        if deterministic:
+            pre_tanh = mean
+        else:
+            pre_tanh = mean + torch.exp(log_std) * standard_normal_like(mean, generator)
+        log_prob = tanh_gaussian_log_prob(pre_tanh, mean, log_std)
+        return self.max_action * torch.tanh(pre_tanh), log_prob
+
+
+class TwinCritic(nn.Module):
+    """Two Q heads, 2 x 256 ReLU each, on ``concat(s, a)``, fused into one stack of ``2K`` MLPs.
+
+    ``forward(obs (K, B, obs_dim), action (K, B, A)) -> q (K, 2, B)``: head ``h`` of agent ``k``
+    is member ``2k + h`` of the stack. Agent ``k``'s two heads are initialised from its generator,
+    head 1 first, layer by layer.
+    """
+
+    def __init__(self, generators, obs_dim: int, act_dim: int, hidden: Sequence[int] = (256, 256),
+                 heads: int = 2):
+        super().__init__()
+        self.heads = heads
+        members = [g for g in generators for _ in range(heads)]
+        self.net = StackedMLP(members, [obs_dim + act_dim, *hidden, 1])
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        k, b, _ = obs.shape
+        x = torch.cat([obs, action], dim=-1)
+        x = x.unsqueeze(1).expand(k, self.heads, b, x.shape[-1]).reshape(k * self.heads, b, -1)
+        return self.net(x).view(k, self.heads, b)
