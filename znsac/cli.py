@@ -1,0 +1,188 @@
+"""The ``znsac`` command line: the only place that parses arguments.
+
+Every failure the project foresees (a bad file, a bad parameter, a refused overwrite) prints one line
+``znsac: error: ...`` and exits with status 2; ``--debug`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from znsac.config import Config, config_fields
+from znsac.errors import ConfigError, ZnsacError
+
+_TRUE, _FALSE = {"true", "1", "yes", "on"}, {"false", "0", "no", "off"}
+
+
+def parse_field_value(name: str, text: str):
+    """Parse the command-line text of Config field ``name`` by its annotation (strict booleans:
+    ``--normalize-states false`` is False, unlike argparse's ``type=bool``)."""
+    fields = {f.name: f for f in config_fields()}
+    if name not in fields:
+        raise ConfigError(f"{name}: not a parameter of the run config")
+    kinds = [k.strip() for k in str(fields[name].type).split("|")]
+    low = text.strip().lower()
+    if "str" in kinds and low == "auto":
+        return "auto"
+    if "None" in kinds and low in ("none", "null", ""):
+        return None
+    for kind in kinds:
+        try:
+            if kind == "bool":
+                if low in _TRUE:
+                    return True
+                if low in _FALSE:
+                    return False
+                continue
+            if kind == "int":
+                return int(text)
+            if kind == "float":
+                return float(text)
+        except ValueError:
+            continue
+    if kinds == ["str"] or kinds == ["str", "None"]:
+        return text
+    raise ConfigError(f"{name}: cannot read {text!r} as {' or '.join(kinds)}")
+
+
+def _add_config_flags(p: argparse.ArgumentParser) -> None:
+    defaults = Config(algo="znsac_bc")
+    for f in config_fields():
+        flag = "--" + f.name.replace("_", "-")
+        p.add_argument(flag, dest=f.name, metavar=f.name.upper(), default=None,
+                       help=f"(default: {getattr(defaults, f.name)!r} for znsac_bc; auto fields follow --algo)")
+
+
+def config_from_args(ns: argparse.Namespace, **overrides) -> Config:
+    values = {}
+    for f in config_fields():
+        text = getattr(ns, f.name, None)
+        if text is not None:
+            values[f.name] = parse_field_value(f.name, text)
+    values.update(overrides)
+    return Config(**values)
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def _cmd_train(ns) -> int:
+    from znsac.train import run_name, train_many
+
+    seeds = [int(s) for s in ns.seeds.split(",")] if ns.seeds else None
+    if seeds:
+        configs = [config_from_args(ns, seed=s) for s in seeds]
+    else:
+        configs = [config_from_args(ns)]
+    if ns.out is None:
+        outs = [Path("runs") / run_name(c) for c in configs]
+    elif len(configs) == 1:
+        outs = [Path(ns.out)]
+    else:
+        outs = [Path(ns.out) / f"seed{c.seed}" for c in configs]
+    records = train_many(configs, outs, progress=not ns.no_progress)
+    for rec in records:
+        print(f"{rec.path}: {rec.status}, score {rec.score:.2f} "
+              f"(mean D4RL-normalized score of the final {rec.config['final_evals']} evaluations)")
+    return 0
+
+
+def _cmd_data_info(ns) -> int:
+    from znsac import data
+
+    d = data.info(ns.dataset, mode=ns.mode)
+    print(json.dumps(d, indent=2, sort_keys=True, default=str) if ns.json else data.format_info(d))
+    return 0
+
+
+def _cmd_data_make(ns) -> int:
+    from znsac import generate
+
+    if ns.name == "all":
+        generate.make_all(size=ns.size)
+    else:
+        generate.make_dataset(ns.name, size=ns.size)
+    return 0
+
+
+def _cmd_data_verify(ns) -> int:
+    from znsac import generate
+
+    ok = generate.verify(ns.name)
+    return 0 if ok else 1
+
+
+def _cmd_data_behaviour(ns) -> int:
+    from znsac import generate
+
+    generate.train_behaviour(ns.task, ns.out, env_steps=ns.env_steps, seed=ns.seed)
+    return 0
+
+
+def _cmd_data_select(ns) -> int:
+    from znsac import generate
+
+    generate.select_policies(ns.task, ns.run)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="znsac", description="ZNSAC-BC reproducibility study: train offline-RL agents, make and inspect datasets.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("train", help="train an agent with the paper's protocol and write a run record")
+    _add_config_flags(p)
+    p.add_argument("--seeds", help="comma-separated seeds trained together in one process (overrides --seed)")
+    p.add_argument("--out", help="run directory (with --seeds: a parent, one seed<N>/ per seed)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train)
+
+    pd_ = sub.add_parser("data", help="D4RL-format datasets: inspect, make, verify, behaviour policies")
+    dsub = pd_.add_subparsers(dest="data_command", required=True)
+    q = dsub.add_parser("info", help="validate a dataset file and print what it holds")
+    q.add_argument("dataset", help="a D4RL name (hopper-medium-v2), one of ours (hopper-medium) or a path")
+    q.add_argument("--mode", default="qlearning", choices=["qlearning", "stored"])
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(func=_cmd_data_info)
+    q = dsub.add_parser("make", help="make one of our datasets (or all twenty) from the committed behaviour policies")
+    q.add_argument("name", help="e.g. hopper-medium, or all")
+    q.add_argument("--size", type=int, default=1_000_000, help="samples per dataset (default 1M)")
+    q.set_defaults(func=_cmd_data_make)
+    q = dsub.add_parser("verify", help="regenerate a dataset and compare its hash with the manifest")
+    q.add_argument("name")
+    q.set_defaults(func=_cmd_data_verify)
+    q = dsub.add_parser("behaviour", help="train a behaviour policy with online SAC (resumable)")
+    q.add_argument("task", help="hopper, halfcheetah, walker2d or ant")
+    q.add_argument("--out", required=True, help="run directory (checkpoints, snapshots, progress.csv)")
+    q.add_argument("--env-steps", type=int, default=1_000_000)
+    q.add_argument("--seed", type=int, default=0)
+    q.set_defaults(func=_cmd_data_behaviour)
+    q = dsub.add_parser("select", help="pick the expert and medium policies of a behaviour run and commit them")
+    q.add_argument("task")
+    q.add_argument("--run", required=True, help="the behaviour run directory")
+    q.set_defaults(func=_cmd_data_select)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    try:
+        return ns.func(ns)
+    except ZnsacError as err:
+        if ns.debug:
+            raise
+        print(f"znsac: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("znsac: interrupted; a rerun with the same --out resumes from the last checkpoint", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
