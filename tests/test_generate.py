@@ -1,0 +1,316 @@
+"""Tests of znsac.generate: online SAC runs and resumes, policy selection, D4RL-style datasets.
+
+Everything runs on a tiny behaviour run (hidden 8, 1000 env steps) made once per module.
+"""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+import znsac.generate as gen
+from znsac.config import Config
+from znsac.data import array_hash, load_d4rl
+from znsac.errors import ConfigError, DataError
+from znsac.networks import TanhGaussianActor, make_generators
+
+torch.set_num_threads(1)
+
+TINY = Config(algo="sac", seed=0, hidden=8, batch_size=32)
+RUN = dict(start_steps=100, eval_every=250, checkpoint_every=300, eval_episodes=2, config=TINY,
+           progress=False, threads=1)
+SIZE = 1500
+KINDS = ("random", "medium", "expert", "medium-replay", "medium-expert")
+
+
+class Killed(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """A straight 1000-step run, and one killed at step 750 (last checkpoint 600) then resumed."""
+    root = tmp_path_factory.mktemp("runs")
+    straight = gen.train_behaviour("hopper", root / "straight", env_steps=1000, seed=0, **RUN)
+
+    real_save = gen.save_policy
+
+    def dying_save(path, actor, member=0):
+        if "step_0000750" in str(path):
+            raise Killed
+        return real_save(path, actor, member)
+
+    gen.save_policy = dying_save
+    try:
+        with pytest.raises(Killed):
+            gen.train_behaviour("hopper", root / "killed", env_steps=1000, seed=0, **RUN)
+    finally:
+        gen.save_policy = real_save
+    resumed = gen.train_behaviour("hopper", root / "killed", env_steps=1000, seed=0, **RUN)
+    return {"root": root, "straight": straight, "resumed": resumed}
+
+
+@pytest.fixture(scope="module")
+def behaviour(runs):
+    bdir = runs["root"] / "behaviour"
+    manifest = gen.select_policies("hopper", runs["root"] / "straight", bdir, candidates=2, episodes=2,
+                                   reference_episodes=3, progress=False)
+    return {"dir": bdir, "manifest": manifest}
+
+
+@pytest.fixture(scope="module")
+def datasets(behaviour, tmp_path_factory):
+    out = tmp_path_factory.mktemp("datasets")
+    manifest = out / "manifest.json"
+    paths = {kind: gen.make_dataset(f"hopper-{kind}", out, size=SIZE, seed=0, progress=False,
+                                    behaviour_dir=behaviour["dir"], manifest=manifest, n_envs=3)
+             for kind in KINDS}
+    return {"paths": paths, "raw": {k: load_d4rl(p) for k, p in paths.items()}, "manifest": manifest,
+            "out": out}
+
+
+def _checkpoint(run_dir):
+    return torch.load(run_dir / gen.CHECKPOINT_FILE, weights_only=False)
+
+
+def _flat(tree, prefix=""):
+    """(key, tensor-or-value) pairs of a nested state dict, for an exact comparison."""
+    if isinstance(tree, dict):
+        for k in sorted(tree, key=str):
+            yield from _flat(tree[k], f"{prefix}/{k}")
+    elif isinstance(tree, (list, tuple)):
+        for i, v in enumerate(tree):
+            yield from _flat(v, f"{prefix}/{i}")
+    else:
+        yield prefix, tree
+
+
+def _same(a, b):
+    if isinstance(a, torch.Tensor):
+        return torch.equal(a, b)
+    if isinstance(a, np.ndarray):
+        return np.array_equal(a, b)
+    return a == b or (a != a and b != b)  # NaN == NaN here
+
+
+# ------------------------------------------------------------------------------- online SAC
+
+
+class TestTrainBehaviour:
+    def test_runs_and_records(self, runs):
+        d = runs["root"] / "straight"
+        s = runs["straight"]
+        assert s["env_step"] == 1000 and s["updates"] == 1000 - 100 + 1 and s["resumed_from"] is None
+        rows = gen._read_progress(d / gen.PROGRESS_FILE)
+        assert [int(r["env_step"]) for r in rows] == [250, 500, 750, 1000]
+        for r in rows:
+            assert (d / r["snapshot"]).is_file()
+            float(r["return_sampled"]), float(r["return_det"])
+        run = json.loads((d / gen.RUN_FILE).read_text())
+        assert run["task"] == "hopper" and run["config"]["hidden"] == 8
+
+    def test_killed_run_resumes_bit_identically(self, runs):
+        assert runs["resumed"]["resumed_from"] == 600
+        a, b = _checkpoint(runs["root"] / "straight"), _checkpoint(runs["root"] / "killed")
+        for key in ("env_step", "updates", "episode", "episode_start", "episodes", "rng"):
+            assert a[key] == b[key], key
+        for name in ("obs", "action", "reward", "next_obs", "terminal"):
+            assert torch.equal(a["buffer"][name], b["buffer"][name]), name
+        fa, fb = dict(_flat(a["agent"])), dict(_flat(b["agent"]))
+        assert fa.keys() == fb.keys()
+        different = [k for k in fa if not _same(fa[k], fb[k])]
+        assert not different
+        ra = gen._read_progress(runs["root"] / "straight" / gen.PROGRESS_FILE)
+        rb = gen._read_progress(runs["root"] / "killed" / gen.PROGRESS_FILE)
+        strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
+        assert strip(ra) == strip(rb)
+
+    def test_finished_run_extends(self, runs, tmp_path):
+        d = tmp_path / "ext"
+        shutil.copytree(runs["root"] / "straight", d)
+        out = gen.train_behaviour("hopper", d, env_steps=1100, seed=0, **{**RUN, "eval_every": 50})
+        assert out["resumed_from"] == 1000 and out["env_step"] == 1100
+        rows = gen._read_progress(d / gen.PROGRESS_FILE)
+        assert [int(r["env_step"]) for r in rows][-3:] == [1000, 1050, 1100]
+
+    def test_refuses_a_different_run_in_the_same_dir(self, runs, tmp_path):
+        d = tmp_path / "other"
+        shutil.copytree(runs["root"] / "straight", d)
+        with pytest.raises(ConfigError, match="different run"):
+            gen.train_behaviour("hopper", d, env_steps=1000, seed=1, **RUN)
+        with pytest.raises(ConfigError, match="online SAC"):
+            gen.train_behaviour("hopper", tmp_path / "x", config=Config(algo="td3_bc"), progress=False)
+
+
+# ------------------------------------------------------------------------------- selection
+
+
+class TestSelectPolicies:
+    def test_artefacts_and_json(self, behaviour):
+        m, folder = behaviour["manifest"], behaviour["dir"] / "hopper"
+        for role in ("expert", "medium", "medium_replay"):
+            assert gen.sha256_file(folder / m[role]["file"]) == m[role]["sha256"]
+        assert m["medium"]["env_step"] <= m["expert"]["env_step"]
+        expert_cands = m["selection"]["expert_candidates"]
+        assert m["expert"]["selection_return"] == max(c["mean"] for c in expert_cands)
+        refs = m["references"]
+        assert refs["expert_is"] == "expert_sampled" and refs["random"]["episodes"] == 3
+        assert "normalized_d4rl" in refs["random"]
+        assert gen.load_behaviour("hopper", behaviour["dir"])["task"] == "hopper"
+
+    def test_medium_replay_is_the_buffer_up_to_the_medium_step(self, runs, behaviour):
+        m = behaviour["manifest"]["medium_replay"]
+        with np.load(behaviour["dir"] / "hopper" / m["file"]) as z:
+            actions, seeds, lengths = z["actions"], z["seeds"], z["lengths"]
+        assert lengths.sum() == m["samples"] <= m["env_step"]
+        assert seeds.tolist() == [gen.train_episode_seed(0, e) for e in range(len(seeds))]
+        buf = _checkpoint(runs["root"] / "straight")["buffer"]
+        n = m["samples"]
+        np.testing.assert_array_equal(actions, buf["action"][:n].numpy())
+        replayed = gen.replay_episodes("hopper", seeds, lengths, actions)
+        np.testing.assert_array_equal(replayed["rewards"], buf["reward"][:n].numpy())
+        np.testing.assert_array_equal(replayed["observations"], buf["obs"][:n].numpy())
+        np.testing.assert_array_equal(replayed["next_observations"], buf["next_obs"][:n].numpy())
+
+    def test_missing_behaviour_names_the_path(self, tmp_path):
+        with pytest.raises(DataError, match=str(tmp_path / "walker2d")):
+            gen.load_behaviour("walker2d", tmp_path)
+        with pytest.raises(DataError, match="not found"):
+            gen.make_dataset("walker2d-medium", tmp_path, size=100, behaviour_dir=tmp_path, manifest=None,
+                             progress=False)
+
+
+def test_policy_file_round_trip(tmp_path):
+    actor = TanhGaussianActor(make_generators([3]), 11, 3, hidden=(8, 8))
+    gen.save_policy(tmp_path / "a.npz", actor)
+    gen.save_policy(tmp_path / "b.npz", actor)
+    assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+    back = gen.load_policy(tmp_path / "a.npz")
+    obs = torch.randn(1, 5, 11)
+    assert torch.equal(back(obs, deterministic=True)[0], actor(obs, deterministic=True)[0])
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(DataError, match="not a policy file"):
+        gen.load_policy(tmp_path / "bad.npz")
+
+
+# ------------------------------------------------------------------------------- datasets
+
+
+def check_d4rl_rules(raw, size):
+    a = raw.arrays
+    n = a["rewards"].shape[0]
+    assert 0 < n <= size
+    for key in ("observations", "actions", "rewards", "next_observations"):
+        assert a[key].dtype == np.float32, key
+    ends = a["terminals"] | a["timeouts"]
+    assert ends[-1], "whole episodes only"
+    assert not (a["terminals"] & a["timeouts"]).any()
+    inside = ~ends[:-1]
+    np.testing.assert_array_equal(a["next_observations"][:-1][inside], a["observations"][1:][inside])
+    assert not np.array_equal(a["next_observations"][:-1][~inside], a["observations"][1:][~inside])
+    starts = np.concatenate([[0], np.flatnonzero(ends)[:-1] + 1])
+    lengths = np.diff(np.concatenate([starts, [n]]))
+    assert (lengths <= 1000).all()
+    assert (a["timeouts"][np.flatnonzero(ends)] == (lengths == 1000)).all()
+    assert raw.infos["qpos"].shape == (n, 6) and raw.infos["qvel"].shape == (n, 6)
+    assert np.abs(a["actions"]).max() <= 1.0
+    return starts, lengths
+
+
+class TestMakeDataset:
+    @pytest.mark.parametrize("kind", KINDS)
+    def test_d4rl_rules(self, datasets, kind):
+        raw = datasets["raw"][kind]
+        check_d4rl_rules(raw, 2 * SIZE if kind == "medium-expert" else SIZE)
+        md = raw.metadata
+        assert md["env_id"] == "Hopper-v5" and md["kind"] == kind and md["seed"] == 0
+        assert md["array_hash"] == array_hash(raw.arrays)
+        assert json.loads(md["env_kwargs_json"]) == {}
+        assert ("action_log_probs" in raw.infos) == (kind in ("medium", "expert", "medium-expert"))
+        if kind != "random":
+            assert len(md["behaviour_policy_sha256"]) >= 64
+
+    def test_timeouts_at_the_time_limit(self, tmp_path):
+        arrays, meta = gen.generate_arrays("halfcheetah-random", size=2500, seed=1, n_envs=2)
+        assert arrays["rewards"].shape[0] == 2000 and meta["episodes"] == 2
+        np.testing.assert_array_equal(np.flatnonzero(arrays["timeouts"]), [999, 1999])
+        assert not arrays["terminals"].any()
+
+    def test_qpos_is_the_state_before_the_action(self, datasets):
+        raw = datasets["raw"]["random"]
+        env = gen.LockstepEnvs("Hopper-v5", 1)
+        obs = env.reset(0, gen.dataset_episode_seeds("random", 0, 0)[0])
+        np.testing.assert_array_equal(obs.astype(np.float32), raw.arrays["observations"][0])
+        qpos, qvel = env.state(0)
+        np.testing.assert_array_equal(qpos.astype(np.float32), raw.infos["qpos"][0])
+        np.testing.assert_array_equal(qvel.astype(np.float32), raw.infos["qvel"][0])
+        nobs, reward, *_ = env.step(0, raw.arrays["actions"][0])
+        assert np.float32(reward) == raw.arrays["rewards"][0]
+        np.testing.assert_array_equal(nobs.astype(np.float32), raw.arrays["next_observations"][0])
+
+    def test_medium_expert_is_medium_then_expert(self, datasets):
+        me, m, e = (datasets["raw"][k].arrays for k in ("medium-expert", "medium", "expert"))
+        for key in me:
+            np.testing.assert_array_equal(me[key], np.concatenate([m[key], e[key]]))
+
+    def test_medium_replay_reproduces_the_buffer(self, runs, datasets):
+        a = datasets["raw"]["medium-replay"].arrays
+        buf = _checkpoint(runs["root"] / "straight")["buffer"]
+        n = a["rewards"].shape[0]
+        np.testing.assert_array_equal(a["rewards"], buf["reward"][:n].numpy())
+        np.testing.assert_array_equal(a["observations"], buf["obs"][:n].numpy())
+        np.testing.assert_array_equal(a["terminals"], buf["terminal"][:n].numpy().astype(bool))
+
+    def test_deterministic(self, behaviour, datasets, tmp_path):
+        again = gen.make_dataset("hopper-expert", tmp_path, size=SIZE, seed=0, progress=False,
+                                 behaviour_dir=behaviour["dir"], manifest=None, n_envs=3)
+        assert gen.sha256_file(again) == gen.sha256_file(datasets["paths"]["expert"])
+        other, _ = gen.generate_arrays("hopper-expert", size=SIZE, seed=1, behaviour_dir=behaviour["dir"], n_envs=3)
+        assert array_hash(other) != datasets["raw"]["expert"].metadata["array_hash"]
+
+    def test_episodes_do_not_depend_on_the_lane(self, behaviour):
+        # per-episode seeds and noise: with one or three lanes, episode j is the same episode
+        one, _ = gen.generate_arrays("hopper-random", size=300, seed=2, n_envs=1)
+        three, _ = gen.generate_arrays("hopper-random", size=300, seed=2, n_envs=3)
+        assert array_hash(one) == array_hash(three)
+
+    def test_manifest_and_verify(self, behaviour, datasets):
+        manifest = json.loads(datasets["manifest"].read_text())
+        for kind in KINDS:
+            entry = manifest["datasets"][f"znsac-hopper-{kind}-v5"]
+            assert entry["array_hash"] == datasets["raw"][kind].metadata["array_hash"]
+            assert entry["samples"] == datasets["raw"][kind].n_samples
+            assert entry["file_sha256"] == gen.sha256_file(datasets["paths"][kind])
+        assert gen.verify("hopper-medium", datasets["manifest"], behaviour["dir"], progress=False)["ok"]
+        bad = dict(manifest)
+        bad["datasets"] = {k: dict(v) for k, v in manifest["datasets"].items()}
+        bad["datasets"]["znsac-hopper-random-v5"]["array_hash"] = "0" * 64
+        bad_path = datasets["out"] / "bad_manifest.json"
+        bad_path.write_text(json.dumps(bad))
+        with pytest.raises(DataError, match="differs"):
+            gen.verify("hopper-random", bad_path, behaviour["dir"], progress=False)
+        with pytest.raises(DataError, match="not in"):
+            gen.verify("ant-random", bad_path, behaviour["dir"], progress=False)
+
+    def test_make_all_skips_tasks_without_behaviour(self, behaviour, tmp_path, capsys):
+        out = gen.make_all(tmp_path, size=200, behaviour_dir=behaviour["dir"], manifest=tmp_path / "m.json",
+                           tasks=["hopper", "walker2d"], kinds=["random", "medium"], n_envs=2, progress=False)
+        assert out["made"] == ["znsac-hopper-random-v5", "znsac-hopper-medium-v5", "znsac-walker2d-random-v5"]
+        assert out["skipped"] == ["znsac-walker2d-medium-v5"]
+        assert "skipping znsac-walker2d-medium-v5" in capsys.readouterr().out
+        m = json.loads((tmp_path / "m.json").read_text())
+        assert set(m["tasks"]) == {"hopper"} and "random" in m["tasks"]["hopper"]
+
+    def test_bad_names(self, tmp_path):
+        with pytest.raises(DataError, match="unknown env"):
+            gen.make_dataset("pogo-medium", tmp_path, progress=False, manifest=None)
+        with pytest.raises(DataError, match="unknown kind"):
+            gen.make_dataset("hopper-great", tmp_path, progress=False, manifest=None)
+        with pytest.raises(DataError, match="not generated"):
+            gen.make_dataset("hopper-medium-v2", tmp_path, progress=False, manifest=None)
+        with pytest.raises(ConfigError, match="size"):
+            gen.make_dataset("hopper-random", tmp_path, size=0, progress=False, manifest=None)
+        with pytest.raises(DataError, match="no whole episode"):
+            gen.generate_arrays("halfcheetah-random", size=999)

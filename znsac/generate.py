@@ -1,0 +1,1228 @@
+"""Behaviour policies and D4RL-style datasets on Gymnasium MuJoCo v5, following D4RL's recipe.
+
+D4RL (Fu et al., 2020; ``scripts/generation/mujoco/``) trained rlkit SAC agents online, kept
+snapshots, and collected 1M-sample datasets from them with *sampled* actions. This module does
+the same on Gymnasium's v5 tasks with the project's own SAC (``Config(algo="sac")``):
+
+1. ``train_behaviour``: online SAC, one gradient step per env step after ``start_steps`` uniform
+   random actions; a policy snapshot and its evaluation every ``eval_every`` steps; a checkpoint
+   every ``checkpoint_every`` steps from which a killed run resumes.
+2. ``select_policies``: picks the *expert* (best many-episode return) and the *medium* policy (the
+   return closest to a third of the expert's), cuts the *medium-replay* buffer at the medium
+   snapshot's step, measures our random and expert reference returns, and writes the small
+   committed artefacts under ``data/behaviour/<task>/``.
+3. ``make_dataset``: the five kinds -- random (uniform actions), medium and expert (actions sampled
+   from the policy), medium-replay (re-simulated from the stored actions and reset seeds),
+   medium-expert (medium then expert, concatenated) -- written with ``znsac.data.write_d4rl``.
+4. ``update_manifest``, ``make_all``, ``verify``: the manifest ``data/manifest.json`` of what was
+   made, from what, with which array hashes, and its regeneration check.
+
+Choices where D4RL is silent or differs (each also in the docstrings below):
+
+* **Whole episodes only, at most ``size`` samples.** Episodes are numbered; a dataset holds the
+  longest run of episodes 0, 1, 2, ... whose total length is at most ``size`` (HalfCheetah's
+  1000-step episodes give exactly 1M; Hopper falls slightly short). ``timeouts[i]`` marks the
+  1000-step limit, ``terminals[i]`` a task termination; exactly one of the two ends every episode.
+* **float32 everywhere**, medium-replay included (D4RL v2 stores medium-replay in float64):
+  the simulator's float64 observations are rounded once, the way every other kind is.
+* **Seeds.** Dataset episode ``j`` of kind ``k`` with seed ``s`` resets with a seed drawn from
+  ``SeedSequence([TAG, k, s, j, 0])`` and draws its action noise from its own generator
+  ``SeedSequence([TAG, k, s, j, 1])``, so an episode does not depend on which lane stepped it.
+  Training episode ``e`` of run seed ``s`` resets with ``s * 1_000_000 + e``.
+* **Medium-replay is stored as actions + reset seeds** (a compressed npz): MuJoCo is
+  deterministic, so replaying them regenerates observations and rewards exactly; hashes of the
+  recorded rewards and observations are stored and checked on every re-simulation.
+* **Reference returns**: our random (uniform actions) and expert returns over 100 episodes each;
+  the expert's both with sampled and with deterministic actions, the sampled one being the
+  reference (it is the behaviour that made the expert dataset).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import math
+import os
+import tempfile
+import time
+import zipfile
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from znsac.errors import ConfigError, DataError, RunError
+from znsac.evaluate import LockstepEnvs, actor_act_fn, evaluate_policy, resolve_env_id
+from znsac.networks import TanhGaussianActor, make_generators, tanh_gaussian_log_prob
+
+#: Bumped whenever a change makes the same inputs give different arrays.
+GENERATOR_VERSION = "1"
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_BEHAVIOUR_DIR = ROOT / "data" / "behaviour"
+DEFAULT_DATASET_DIR = ROOT / "data" / "datasets"
+DEFAULT_MANIFEST = ROOT / "data" / "manifest.json"
+
+#: Kinds that need behaviour policies, and the index each kind mixes into its episode seeds.
+POLICY_KINDS = ("medium", "medium-replay", "medium-expert", "expert")
+_KIND_INDEX = {"random": 0, "medium": 1, "medium-replay": 2, "medium-expert": 3, "expert": 4}
+_SEED_TAG = 0x7A6E5AC  # "znsac"
+
+#: Seeds of the evaluations made while choosing and measuring policies (disjoint from the
+#: training episodes' ``seed * 1_000_000 + e`` for runs of fewer than 900k episodes).
+EVAL_SEED_OFFSET = 900_000      # progress.csv evaluations: seed * 1_000_000 + 900_000 + j
+SELECT_SEED = 1_000_000_000     # re-evaluation of the candidate snapshots
+REFERENCE_SEED = 1_100_000_000  # the 100-episode reference returns
+
+RUN_FILE, PROGRESS_FILE, CHECKPOINT_FILE = "run.json", "progress.csv", "checkpoint.ckpt"
+PROGRESS_COLUMNS = ("env_step", "updates", "episodes", "return_sampled", "std_sampled",
+                    "return_det", "std_det", "wall_s", "snapshot")
+BEHAVIOUR_FILE = "behaviour.json"
+
+
+# =============================================================================== small helpers
+
+
+def _task_info(task: str):
+    from znsac.data import TASKS
+
+    key = str(task).strip().lower()
+    if key not in TASKS:
+        raise DataError(f"task {task!r}: unknown; allowed: {', '.join(TASKS)}")
+    return TASKS[key]
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """SHA-256 hex digest of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _sha256_array(arr: np.ndarray) -> str:
+    arr = np.ascontiguousarray(arr)
+    return hashlib.sha256(arr.dtype.str.encode() + repr(arr.shape).encode() + arr.tobytes()).hexdigest()
+
+
+def _umask_mode() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+def _atomic_write(path: Path, write) -> None:
+    """Call ``write(tmp_path)``, then move the file to ``path`` (same directory, ``os.replace``)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, _umask_mode())  # mkstemp makes 0600 files
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    _atomic_write(Path(path), lambda tmp: Path(tmp).write_bytes(data))
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    _atomic_write_bytes(Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+def _write_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
+    """A compressed ``.npz`` with fixed entry dates and order: the same arrays give the same bytes
+    (``np.savez_compressed`` stamps the current time into every entry)."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name in sorted(arrays):
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            with zf.open(info, "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asarray(arrays[name]), allow_pickle=False)
+    _atomic_write_bytes(Path(path), buf.getvalue())
+
+
+def _stats(returns: np.ndarray, seed: int) -> dict[str, Any]:
+    r = np.asarray(returns, dtype=np.float64).reshape(-1)
+    return {"mean": float(r.mean()), "std": float(r.std()), "episodes": int(r.size), "seed": int(seed)}
+
+
+def _with_scores(task: str, stats: dict[str, Any]) -> dict[str, Any]:
+    from znsac.scores import d4rl_normalized_score
+
+    out = dict(stats)
+    out["normalized_d4rl"] = float(d4rl_normalized_score(task, stats["mean"]))
+    return out
+
+
+def versions() -> dict[str, str]:
+    """Versions of the packages whose behaviour fixes the generated arrays."""
+    import gymnasium
+    import mujoco
+
+    return {"gymnasium": gymnasium.__version__, "mujoco": mujoco.__version__,
+            "numpy": np.__version__, "torch": torch.__version__.split("+")[0]}
+
+
+def _set_threads(threads: int) -> None:
+    if threads and threads > 0:
+        torch.set_num_threads(int(threads))
+
+
+# =============================================================================== policy files
+
+
+def save_policy(path: str | os.PathLike, actor: TanhGaussianActor, member: int = 0) -> Path:
+    """Write member ``member`` of a stacked ``TanhGaussianActor`` as a small float32 ``.npz``.
+
+    Keys: the actor's ``state_dict`` names (``net.layers.0.weight`` of shape ``(1, in, out)``,
+    ...) and ``max_action``. The bytes depend on the weights only (fixed zip dates).
+    """
+    arrays = {k: v.detach().cpu()[member: member + 1].numpy().astype(np.float32)
+              for k, v in actor.state_dict().items()}
+    arrays["max_action"] = np.array(actor.max_action, dtype=np.float32)
+    path = Path(path)
+    _write_npz(path, arrays)
+    return path
+
+
+def load_policy(path: str | os.PathLike) -> TanhGaussianActor:
+    """Read a policy written by ``save_policy`` into a ``K = 1`` ``TanhGaussianActor`` (CPU).
+
+    Raises:
+      DataError: the file is missing or is not such a policy.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"behaviour policy not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        n_layers = sum(1 for k in arrays if k.endswith(".weight"))
+        weights = [arrays[f"net.layers.{i}.weight"] for i in range(n_layers)]
+        obs_dim, act_dim = weights[0].shape[1], weights[-1].shape[2] // 2
+        hidden = tuple(int(w.shape[2]) for w in weights[:-1])
+        actor = TanhGaussianActor(make_generators([0]), obs_dim, act_dim, hidden=hidden,
+                                  max_action=float(arrays["max_action"]))
+        actor.load_state_dict({k: torch.from_numpy(v) for k, v in arrays.items() if k != "max_action"})
+    except (KeyError, ValueError, OSError, RuntimeError, zipfile.BadZipFile) as err:
+        raise DataError(f"{path}: not a policy file written by save_policy ({err})") from err
+    actor.eval()
+    return actor
+
+
+# =============================================================================== replay buffer
+
+
+class ReplayBuffer:
+    """A preallocated numpy FIFO of transitions, float32 (``terminal`` is the task's own end;
+    time-limit truncations are not terminal)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int):
+        self.capacity = int(capacity)
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.action = np.zeros((capacity, act_dim), np.float32)
+        self.reward = np.zeros(capacity, np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.terminal = np.zeros(capacity, np.float32)
+        self.total = 0  # transitions ever added; the newest is at (total - 1) % capacity
+
+    @property
+    def size(self) -> int:
+        return min(self.total, self.capacity)
+
+    def add(self, obs, action, reward, next_obs, terminal) -> None:
+        i = self.total % self.capacity
+        self.obs[i], self.action[i], self.reward[i] = obs, action, reward
+        self.next_obs[i], self.terminal[i] = next_obs, terminal
+        self.total += 1
+
+    def rows(self, start: int, stop: int) -> np.ndarray:
+        """Buffer rows of the transitions number ``start .. stop - 1`` (must still be held)."""
+        if start < self.total - self.size or stop > self.total:
+            raise RunError(f"replay buffer: transitions {start}..{stop} are no longer held")
+        return np.arange(start, stop) % self.capacity
+
+    def sample(self, rng: np.random.Generator, batch_size: int):
+        """A uniform minibatch with replacement as the agents' ``Batch`` of ``(1, B, ...)`` tensors."""
+        from znsac.agents import Batch
+
+        idx = rng.integers(0, self.size, size=batch_size)
+        t = lambda a: torch.from_numpy(a[idx]).unsqueeze(0)  # noqa: E731
+        return Batch(obs=t(self.obs), action=t(self.action), reward=t(self.reward),
+                     next_obs=t(self.next_obs), done=t(self.terminal))
+
+    def state(self) -> dict[str, Any]:
+        n = self.size
+        return {"capacity": self.capacity, "total": self.total,
+                **{k: torch.from_numpy(getattr(self, k)[:n].copy())
+                   for k in ("obs", "action", "reward", "next_obs", "terminal")}}
+
+    def load(self, state: Mapping[str, Any]) -> None:
+        if int(state["capacity"]) != self.capacity:
+            raise ConfigError(f"buffer_size: the checkpoint's buffer holds {state['capacity']}, got {self.capacity}")
+        n = state["obs"].shape[0]
+        for k in ("obs", "action", "reward", "next_obs", "terminal"):
+            getattr(self, k)[:n] = state[k].numpy()
+        self.total = int(state["total"])
+
+
+# =============================================================================== online SAC
+
+
+def train_episode_seed(seed: int, episode: int) -> int:
+    """Reset seed of training episode ``episode`` of a run with seed ``seed``."""
+    return int(seed) * 1_000_000 + int(episode)
+
+
+def _read_progress(path: Path) -> list[dict[str, str]]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _write_progress(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=PROGRESS_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    _atomic_write_bytes(path, buf.getvalue().encode())
+
+
+def _append_progress(path: Path, row: Mapping[str, Any]) -> None:
+    new = not path.is_file()
+    with open(path, "a", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=PROGRESS_COLUMNS, lineterminator="\n")
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def train_behaviour(
+    task: str,
+    out_dir: str | os.PathLike,
+    env_steps: int = 1_000_000,
+    seed: int = 0,
+    start_steps: int = 10_000,
+    eval_every: int = 10_000,
+    checkpoint_every: int = 50_000,
+    eval_episodes: int = 10,
+    buffer_size: int = 1_000_000,
+    config=None,
+    env_kwargs: dict[str, Any] | None = None,
+    threads: int = 1,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train a behaviour policy with online SAC; resumable.
+
+    Online SAC with the project's agent (``Config(algo="sac")``: standard hyperparameters, lr 3e-4,
+    batch 256, gamma 0.99, tau 0.005, automatic temperature): ``start_steps`` steps of uniform
+    random actions, then actions sampled from the policy, one gradient update per env step from
+    step ``start_steps`` on; minibatches sampled uniformly with replacement from a FIFO buffer of
+    ``buffer_size``. Training episode ``e`` resets with ``seed * 1_000_000 + e`` so that the buffer
+    can be re-simulated from its actions alone (see ``select_policies``).
+
+    Every ``eval_every`` env steps: the actor is saved to ``snapshots/step_XXXXXXX.npz`` and
+    evaluated on ``eval_episodes`` episodes with sampled and with deterministic actions (reset
+    seeds ``seed * 1_000_000 + 900_000 + j``, the same every time), appended to ``progress.csv``
+    (columns ``PROGRESS_COLUMNS``; ``wall_s`` counts training time over all sessions).
+
+    Every ``checkpoint_every`` env steps and at the end, ``checkpoint.ckpt`` is replaced
+    atomically: agent state (networks, optimisers, temperature, generators), buffer, counters, the
+    numpy generator of random actions and minibatches. A run started again with the same
+    ``out_dir`` resumes from it: the episode in progress is rebuilt by replaying its recorded
+    actions from its reset seed (MuJoCo is deterministic; the replayed observation is checked
+    against the recorded one), and rows of ``progress.csv`` after the checkpoint are dropped. With
+    the same ``threads`` the resumed run is bit-identical to an uninterrupted one (a test checks
+    this on a short run); across thread counts or machines it is not (float summation order). A
+    larger ``env_steps`` extends a finished run.
+
+    Args:
+      task: ``hopper``, ``halfcheetah``, ``walker2d`` or ``ant``.
+      out_dir: the run's directory (created).
+      env_steps: total environment steps of the run.
+      seed: the agent's seed (networks, noise) and the training episodes' reset seeds.
+      start_steps: uniform random steps before the policy acts and updates begin.
+      eval_every: env steps between snapshots/evaluations (0: none).
+      checkpoint_every: env steps between checkpoints (0: only at the end).
+      eval_episodes: episodes per evaluation, for each of sampled and deterministic actions.
+      buffer_size: replay capacity (medium-replay needs the buffer to hold every step up to the
+        medium snapshot: keep it >= env_steps).
+      config: a ``Config(algo="sac", ...)``; default ``Config(algo="sac", seed=seed)``.
+      env_kwargs: keyword arguments for ``gymnasium.make``.
+      threads: torch threads (set for the whole process; 0 leaves torch's default).
+      progress: show a tqdm bar (env steps/s, updates/s, last episode and evaluation returns).
+
+    Returns:
+      ``{"env_step", "updates", "episodes", "wall_s", "updates_per_s", "resumed_from", "out_dir"}``.
+
+    Raises:
+      ConfigError: a bad argument, or ``out_dir`` holds a different run (task, seed, config).
+    """
+    from tqdm.auto import tqdm
+
+    from znsac.agents import make_agent
+    from znsac.config import Config
+
+    info = _task_info(task)
+    if config is None:
+        config = Config(algo="sac", seed=int(seed))
+    if config.algo != "sac":
+        raise ConfigError(f"config.algo: train_behaviour runs online SAC, got {config.algo!r}")
+    for name, value in (("env_steps", env_steps), ("buffer_size", buffer_size), ("eval_episodes", eval_episodes)):
+        if not (isinstance(value, int) and value >= 1):
+            raise ConfigError(f"{name}: must be an integer >= 1, got {value!r}")
+    for name, value in (("start_steps", start_steps), ("eval_every", eval_every),
+                        ("checkpoint_every", checkpoint_every)):
+        if not (isinstance(value, int) and value >= 0):
+            raise ConfigError(f"{name}: must be an integer >= 0, got {value!r}")
+    _set_threads(threads)
+    out = Path(out_dir)
+    (out / "snapshots").mkdir(parents=True, exist_ok=True)
+    env_kwargs = dict(env_kwargs or {})
+    run = {"task": info.env, "env_id": info.gym_id, "env_kwargs": env_kwargs, "seed": int(seed),
+           "start_steps": int(start_steps), "buffer_size": int(buffer_size),
+           "eval_episodes": int(eval_episodes), "config": config.to_dict(),
+           "generator_version": GENERATOR_VERSION}
+    run_path = out / RUN_FILE
+    if run_path.is_file():
+        old = json.loads(run_path.read_text())
+        differs = [k for k in run if k != "generator_version" and old.get(k) != run[k]]
+        if differs:
+            raise ConfigError(f"out_dir: {out} holds a different run ({', '.join(differs)} differ); "
+                              f"use another out_dir")
+    _write_json(run_path, {**run, "env_steps": int(env_steps), "versions": versions()})
+
+    agent = make_agent(config, info.obs_dim, info.act_dim, seeds=[int(seed)], device="cpu")
+    envs = LockstepEnvs(info.gym_id, 1, env_kwargs)
+    buffer = ReplayBuffer(info.obs_dim, info.act_dim, buffer_size)
+    rng = np.random.default_rng([int(seed), 7])  # random actions and minibatch indices
+    env_step = updates = episode = 0
+    episode_start = 0
+    episodes: list[tuple[int, int, int, bool, float]] = []  # (seed, start, length, terminated, return)
+    wall_before = 0.0
+    resumed_from = None
+
+    ckpt_path = out / CHECKPOINT_FILE
+    progress_path = out / PROGRESS_FILE
+    if ckpt_path.is_file():
+        ckpt = torch.load(ckpt_path, weights_only=False)
+        agent.load_state_dict(ckpt["agent"])
+        buffer.load(ckpt["buffer"])
+        rng.bit_generator.state = ckpt["rng"]
+        env_step, updates, episode = ckpt["env_step"], ckpt["updates"], ckpt["episode"]
+        episode_start, wall_before = ckpt["episode_start"], ckpt["wall_s"]
+        episodes = [tuple(e) for e in ckpt["episodes"]]
+        resumed_from = env_step
+        _write_progress(progress_path, [r for r in _read_progress(progress_path)
+                                        if int(r["env_step"]) <= env_step])
+    else:
+        progress_path.unlink(missing_ok=True)
+
+    # (re)start the episode in progress: replay its recorded actions from its reset seed
+    obs = envs.reset(0, train_episode_seed(seed, episode))
+    ep_return = 0.0
+    if env_step > episode_start:
+        for row in buffer.rows(episode_start, env_step):
+            obs, reward, _, _ = envs.step(0, buffer.action[row])
+            ep_return += reward
+        if not np.array_equal(obs.astype(np.float32), buffer.next_obs[(env_step - 1) % buffer.capacity]):
+            raise RunError(f"{ckpt_path}: replaying the episode in progress did not reproduce its "
+                           f"last observation (different MuJoCo build?)")
+
+    def checkpoint():
+        state = {"agent": agent.state_dict(), "buffer": buffer.state(), "rng": rng.bit_generator.state,
+                 "env_step": env_step, "updates": updates, "episode": episode,
+                 "episode_start": episode_start, "episodes": episodes,
+                 "wall_s": wall_before + (time.perf_counter() - t0), "run": run}
+        _atomic_write(ckpt_path, lambda tmp: torch.save(state, tmp))
+
+    def evaluate_and_snapshot():
+        snap = out / "snapshots" / f"step_{env_step:07d}.npz"
+        save_policy(snap, agent.actor)
+        eval_seed = int(seed) * 1_000_000 + EVAL_SEED_OFFSET
+        was_training = agent.actor.training
+        agent.actor.eval()
+        sampled = evaluate_policy(actor_act_fn(agent.actor, deterministic=False, seed=eval_seed),
+                                  info.gym_id, eval_episodes, eval_seed, env_kwargs=env_kwargs)
+        det = evaluate_policy(actor_act_fn(agent.actor, deterministic=True), info.gym_id,
+                              eval_episodes, eval_seed, env_kwargs=env_kwargs)
+        agent.actor.train(was_training)
+        row = {"env_step": env_step, "updates": updates, "episodes": len(episodes),
+               "return_sampled": f"{sampled.mean():.3f}", "std_sampled": f"{sampled.std():.3f}",
+               "return_det": f"{det.mean():.3f}", "std_det": f"{det.std():.3f}",
+               "wall_s": f"{wall_before + time.perf_counter() - t0:.1f}",
+               "snapshot": snap.relative_to(out).as_posix()}
+        _append_progress(progress_path, row)
+        return float(sampled.mean()), float(det.mean())
+
+    t0 = time.perf_counter()
+    update_time, session_updates = 0.0, 0
+    bar = tqdm(total=env_steps, initial=min(env_step, env_steps), unit="step", disable=not progress,
+               dynamic_ncols=True, smoothing=0.05, desc=f"sac {info.env} s{seed}")
+    last_eval = (math.nan, math.nan)
+    last_return = episodes[-1][4] if episodes else math.nan
+    try:
+        while env_step < env_steps:
+            if env_step < start_steps:
+                action = rng.uniform(-1.0, 1.0, info.act_dim).astype(np.float32)
+            else:
+                with torch.no_grad():
+                    x = torch.as_tensor(obs, dtype=torch.float32).view(1, 1, -1)
+                    action = agent.act(x, deterministic=False).view(-1).numpy().astype(np.float32)
+            next_obs, reward, terminated, truncated = envs.step(0, action)
+            buffer.add(obs.astype(np.float32), action, reward, next_obs.astype(np.float32), terminated)
+            env_step += 1
+            ep_return += reward
+            obs = next_obs
+            if env_step >= start_steps:
+                tu = time.perf_counter()
+                agent.update(buffer.sample(rng, config.batch_size))
+                update_time += time.perf_counter() - tu
+                updates += 1
+                session_updates += 1
+            if terminated or truncated:
+                episodes.append((train_episode_seed(seed, episode), episode_start,
+                                 env_step - episode_start, bool(terminated), float(ep_return)))
+                last_return = ep_return
+                episode += 1
+                episode_start = env_step
+                obs = envs.reset(0, train_episode_seed(seed, episode))
+                ep_return = 0.0
+            if eval_every and env_step % eval_every == 0:
+                last_eval = evaluate_and_snapshot()
+            if (checkpoint_every and env_step % checkpoint_every == 0) or env_step == env_steps:
+                checkpoint()
+            if progress and env_step % 200 == 0:
+                bar.update(200)
+                bar.set_postfix(ret=f"{last_return:.0f}", eval_s=f"{last_eval[0]:.0f}",
+                                eval_d=f"{last_eval[1]:.0f}",
+                                upd_s=f"{session_updates / max(update_time, 1e-9):.0f}", refresh=False)
+    finally:
+        bar.close()
+        envs.close()
+    if resumed_from is not None and resumed_from >= env_steps:
+        wall = wall_before
+    else:
+        wall = wall_before + time.perf_counter() - t0
+    return {"env_step": env_step, "updates": updates, "episodes": len(episodes), "wall_s": wall,
+            "updates_per_s": session_updates / update_time if update_time else math.nan,
+            "resumed_from": resumed_from, "out_dir": str(out)}
+
+
+def load_run(run_dir: str | os.PathLike) -> dict[str, Any]:
+    """A behaviour run's ``run.json``, ``progress.csv`` rows and checkpoint (not the agent).
+
+    Raises:
+      DataError: a file is missing.
+    """
+    run_dir = Path(run_dir)
+    for name in (RUN_FILE, PROGRESS_FILE, CHECKPOINT_FILE):
+        if not (run_dir / name).is_file():
+            raise DataError(f"behaviour run: {run_dir / name} not found (train_behaviour writes it)")
+    run = json.loads((run_dir / RUN_FILE).read_text())
+    rows = _read_progress(run_dir / PROGRESS_FILE)
+    ckpt = torch.load(run_dir / CHECKPOINT_FILE, weights_only=False)
+    ckpt.pop("agent", None)
+    if not rows:
+        raise DataError(f"behaviour run: {run_dir / PROGRESS_FILE} has no evaluations")
+    return {"run": run, "progress": rows, "checkpoint": ckpt}
+
+
+# =============================================================================== selection
+
+
+def _evaluate_file(path: Path, env_id: str, episodes: int, seed: int, env_kwargs, deterministic=False):
+    actor = load_policy(path)
+    act = actor_act_fn(actor, deterministic=deterministic, seed=seed)
+    return evaluate_policy(act, env_id, episodes, seed, env_kwargs=env_kwargs)[0]
+
+
+def random_returns(task: str, episodes: int = 100, seed: int = REFERENCE_SEED,
+                   env_kwargs: dict[str, Any] | None = None) -> np.ndarray:
+    """Returns of uniform random actions (a numpy generator seeded with ``seed``) over seeded episodes."""
+    info = _task_info(task)
+    rng = np.random.default_rng(seed)
+    act = lambda obs: rng.uniform(-1.0, 1.0, obs.shape[:-1] + (info.act_dim,)).astype(np.float32)  # noqa: E731
+    return evaluate_policy(act, info.gym_id, episodes, seed, env_kwargs=env_kwargs)[0]
+
+
+def replay_episodes(task: str, seeds: np.ndarray, lengths: np.ndarray, actions: np.ndarray,
+                    env_kwargs: dict[str, Any] | None = None, progress: bool = False,
+                    label: str = "replay") -> dict[str, np.ndarray]:
+    """Re-simulate episodes from their reset seeds and actions.
+
+    Args:
+      task: the task key.
+      seeds, lengths: ``(E,)`` reset seed and length of each episode.
+      actions: ``(sum(lengths), act_dim)`` float32, the episodes' actions back to back.
+
+    Returns:
+      The dataset arrays (``observations``, ``actions``, ``rewards``, ``terminals``, ``timeouts``,
+      ``next_observations``, ``qpos``, ``qvel``), float32 / bool.
+
+    Raises:
+      DataError: an episode ends (terminates) earlier or later than its recorded length.
+    """
+    from tqdm.auto import tqdm
+
+    info = _task_info(task)
+    envs = LockstepEnvs(info.gym_id, 1, env_kwargs)
+    n = int(np.sum(lengths))
+    if actions.shape != (n, info.act_dim):
+        raise DataError(f"{label}: {actions.shape[0]} actions for episodes of {n} steps")
+    nq, nv = envs.raw[0].data.qpos.size, envs.raw[0].data.qvel.size
+    out = {"observations": np.empty((n, info.obs_dim), np.float32),
+           "next_observations": np.empty((n, info.obs_dim), np.float32),
+           "actions": np.ascontiguousarray(actions, np.float32),
+           "rewards": np.empty(n, np.float32), "terminals": np.zeros(n, bool),
+           "timeouts": np.zeros(n, bool), "qpos": np.empty((n, nq), np.float32),
+           "qvel": np.empty((n, nv), np.float32)}
+    row = 0
+    try:
+        for e, (s, length) in enumerate(tqdm(list(zip(seeds, lengths)), disable=not progress,
+                                             desc=label, unit="ep")):
+            obs = envs.reset(0, int(s))
+            for t in range(int(length)):
+                out["observations"][row] = obs
+                out["qpos"][row], out["qvel"][row] = envs.raw[0].data.qpos, envs.raw[0].data.qvel
+                obs, reward, terminated, truncated = envs.step(0, out["actions"][row])
+                out["rewards"][row], out["next_observations"][row] = reward, obs
+                last = t == int(length) - 1
+                if (terminated or truncated) != last:
+                    raise DataError(f"{label}: episode {e} (seed {s}) ended after {t + 1} steps when "
+                                    f"replayed, recorded {length} (different MuJoCo build?)")
+                out["terminals"][row], out["timeouts"][row] = terminated, truncated
+                row += 1
+    finally:
+        envs.close()
+    return out
+
+
+def select_policies(
+    task: str,
+    run_dir: str | os.PathLike,
+    behaviour_dir: str | os.PathLike = DEFAULT_BEHAVIOUR_DIR,
+    candidates: int = 5,
+    episodes: int = 50,
+    reference_episodes: int = 100,
+    medium_fraction: float = 1.0 / 3.0,
+    threads: int = 1,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Choose the expert and medium policies of a behaviour run and write the committed artefacts.
+
+    * expert: the ``candidates`` snapshots with the best ``progress.csv`` sampled return are
+      re-evaluated on ``episodes`` sampled episodes (seeds from ``SELECT_SEED``); the best mean
+      wins (Hopper's return oscillates between snapshots: one 10-episode evaluation is not enough).
+    * medium: among the snapshots taken no later than the expert's, the ``candidates`` whose
+      sampled return is closest to ``medium_fraction`` of the expert's re-evaluated return (D4RL:
+      "trained to about 1/3 of the expert") are re-evaluated likewise; the closest wins.
+    * medium-replay: the complete training episodes that ended by the medium snapshot's env step,
+      taken from the run's final checkpoint, stored as their actions and reset seeds; they are
+      re-simulated here and the recorded rewards and observations checked bit for bit.
+    * references: ``reference_episodes`` episodes (seeds from ``REFERENCE_SEED``, disjoint from the
+      selection's, so the reported numbers are not selection-biased) of uniform random actions,
+      and of the expert with sampled and with deterministic actions, plus the medium policy's
+      sampled return.
+
+    Writes under ``behaviour_dir/<task>/``: ``expert.npz``, ``medium.npz`` (``save_policy``),
+    ``medium_replay.npz`` (``actions`` float32, ``seeds``, ``lengths``, ``terminated``) and
+    ``behaviour.json`` (steps, returns raw and D4RL-normalized, sha256 of every file, the run's
+    settings, the candidates' numbers, package versions).
+
+    Args:
+      task: the task key; must match the run's.
+      run_dir: a ``train_behaviour`` directory.
+      behaviour_dir: where the per-task artefact folders live.
+      candidates, episodes: the re-evaluation of candidate snapshots.
+      reference_episodes: episodes of each reference measurement.
+      medium_fraction: the medium policy's target return as a fraction of the expert's.
+
+    Returns:
+      The ``behaviour.json`` contents.
+
+    Raises:
+      DataError: missing run files or snapshots, a run of another task, a buffer that no longer
+        holds the medium-replay steps, or a re-simulation that does not reproduce the buffer.
+    """
+    info = _task_info(task)
+    _set_threads(threads)
+    run_dir = Path(run_dir)
+    loaded = load_run(run_dir)
+    run, rows, ckpt = loaded["run"], loaded["progress"], loaded["checkpoint"]
+    if run["task"] != info.env:
+        raise DataError(f"{run_dir}: a run of {run['task']}, not {info.env}")
+    env_kwargs = run.get("env_kwargs") or {}
+    for r in rows:
+        if not (run_dir / r["snapshot"]).is_file():
+            raise DataError(f"behaviour run: snapshot {run_dir / r['snapshot']} not found")
+    say = print if progress else (lambda *a, **k: None)
+
+    def reevaluate(chosen: Iterable[dict[str, str]]) -> list[dict[str, Any]]:
+        out = []
+        for r in chosen:
+            ret = _evaluate_file(run_dir / r["snapshot"], info.gym_id, episodes, SELECT_SEED, env_kwargs)
+            out.append({"env_step": int(r["env_step"]), "snapshot": r["snapshot"],
+                        "return_progress": float(r["return_sampled"]), **_stats(ret, SELECT_SEED)})
+            say(f"  step {int(r['env_step']):>8}: {episodes}-episode sampled return {ret.mean():9.1f}"
+                f" (progress.csv {float(r['return_sampled']):.1f})")
+        return out
+
+    say(f"{info.env}: expert candidates")
+    by_return = sorted(rows, key=lambda r: (-float(r["return_sampled"]), int(r["env_step"])))
+    expert_cands = reevaluate(by_return[:candidates])
+    expert = max(expert_cands, key=lambda c: (c["mean"], -c["env_step"]))
+    target = medium_fraction * expert["mean"]
+    say(f"{info.env}: medium candidates (target {target:.1f})")
+    early = [r for r in rows if int(r["env_step"]) <= expert["env_step"]]
+    by_distance = sorted(early, key=lambda r: (abs(float(r["return_sampled"]) - target), int(r["env_step"])))
+    medium_cands = reevaluate(by_distance[:candidates])
+    medium = min(medium_cands, key=lambda c: (abs(c["mean"] - target), c["env_step"]))
+
+    # medium-replay: the complete episodes that ended by the medium step, from the final buffer
+    cut = medium["env_step"]
+    eps = [e for e in ckpt["episodes"] if e[1] + e[2] <= cut]
+    if not eps:
+        raise DataError(f"behaviour run {run_dir}: no complete episode before step {cut}")
+    buf = ckpt["buffer"]
+    n_replay = eps[-1][1] + eps[-1][2]
+    held_from = int(buf["total"]) - buf["obs"].shape[0]
+    if held_from > 0:
+        raise DataError(f"behaviour run {run_dir}: the buffer no longer holds steps before {held_from} "
+                        f"(buffer_size < env_steps); medium-replay needs steps 0..{n_replay}")
+    recorded = {k: buf[k][:n_replay].numpy() for k in ("obs", "action", "reward", "terminal")}
+    seeds = np.array([e[0] for e in eps], np.int64)
+    lengths = np.array([e[2] for e in eps], np.int64)
+    terminated = np.array([e[3] for e in eps], bool)
+    replayed = replay_episodes(info.env, seeds, lengths, recorded["action"], env_kwargs, progress,
+                               f"{info.env} medium-replay check")
+    if not (np.array_equal(replayed["rewards"], recorded["reward"])
+            and np.array_equal(replayed["observations"], recorded["obs"])
+            and np.array_equal(replayed["terminals"], recorded["terminal"].astype(bool))):
+        raise DataError(f"behaviour run {run_dir}: re-simulating the buffer's actions did not "
+                        f"reproduce its rewards/observations")
+
+    # reference returns
+    say(f"{info.env}: reference returns ({reference_episodes} episodes each)")
+    rand = random_returns(info.env, reference_episodes, REFERENCE_SEED, env_kwargs)
+    out_dir = Path(behaviour_dir) / info.env
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = {}
+    for role, chosen in (("expert", expert), ("medium", medium)):
+        actor = load_policy(run_dir / chosen["snapshot"])
+        save_policy(out_dir / f"{role}.npz", actor)
+        files[role] = f"{role}.npz"
+    exp_s = _evaluate_file(out_dir / "expert.npz", info.gym_id, reference_episodes, REFERENCE_SEED, env_kwargs)
+    exp_d = _evaluate_file(out_dir / "expert.npz", info.gym_id, reference_episodes, REFERENCE_SEED,
+                           env_kwargs, deterministic=True)
+    med_s = _evaluate_file(out_dir / "medium.npz", info.gym_id, reference_episodes, REFERENCE_SEED, env_kwargs)
+    _write_npz(out_dir / "medium_replay.npz", {"actions": recorded["action"], "seeds": seeds,
+                                               "lengths": lengths, "terminated": terminated})
+    manifest = {
+        "task": info.env, "env_id": info.gym_id, "env_kwargs": env_kwargs,
+        "generator_version": GENERATOR_VERSION, "versions": versions(),
+        "run": {"dir": str(run_dir), "seed": run["seed"], "env_steps": int(ckpt["env_step"]),
+                "start_steps": run["start_steps"], "updates": int(ckpt["updates"]),
+                "wall_s": float(ckpt["wall_s"]), "episodes": len(ckpt["episodes"]),
+                "config": run["config"], "evaluations": len(rows)},
+        "selection": {"candidates": candidates, "episodes": episodes, "seed": SELECT_SEED,
+                      "medium_fraction": medium_fraction, "target": target,
+                      "expert_candidates": expert_cands, "medium_candidates": medium_cands},
+        "expert": {"file": files["expert"], "sha256": sha256_file(out_dir / files["expert"]),
+                   "env_step": expert["env_step"], "selection_return": expert["mean"],
+                   "return_sampled": _with_scores(info.env, _stats(exp_s, REFERENCE_SEED)),
+                   "return_det": _with_scores(info.env, _stats(exp_d, REFERENCE_SEED))},
+        "medium": {"file": files["medium"], "sha256": sha256_file(out_dir / files["medium"]),
+                   "env_step": medium["env_step"], "selection_return": medium["mean"],
+                   "return_sampled": _with_scores(info.env, _stats(med_s, REFERENCE_SEED))},
+        "medium_replay": {
+            "file": "medium_replay.npz", "sha256": sha256_file(out_dir / "medium_replay.npz"),
+            "env_step": cut, "samples": n_replay, "episodes": len(eps),
+            "rewards_sha256": _sha256_array(recorded["reward"]),
+            "observations_sha256": _sha256_array(recorded["obs"]),
+            "return": _with_scores(info.env, _stats([e[4] for e in eps], 0) | {"seed": None})},
+        "references": {
+            "random": _with_scores(info.env, _stats(rand, REFERENCE_SEED)),
+            "expert_sampled": _with_scores(info.env, _stats(exp_s, REFERENCE_SEED)),
+            "expert_det": _with_scores(info.env, _stats(exp_d, REFERENCE_SEED)),
+            "expert_is": "expert_sampled",
+            "note": "random: uniform actions; expert: the expert policy, actions sampled (the "
+                    "reference) or deterministic tanh(mean); seeds REFERENCE_SEED + j"},
+    }
+    _write_json(out_dir / BEHAVIOUR_FILE, manifest)
+    return manifest
+
+
+def load_behaviour(task: str, behaviour_dir: str | os.PathLike = DEFAULT_BEHAVIOUR_DIR) -> dict[str, Any]:
+    """The ``behaviour.json`` of a task, with each file's sha256 checked.
+
+    Raises:
+      DataError: the folder or a file is missing (the path looked at is named) or a file's sha256
+        differs from the one recorded.
+    """
+    info = _task_info(task)
+    folder = Path(behaviour_dir) / info.env
+    path = folder / BEHAVIOUR_FILE
+    if not path.is_file():
+        raise DataError(f"no behaviour policies for {info.env}: {path} not found "
+                        f"(make them with train_behaviour and select_policies)")
+    manifest = json.loads(path.read_text())
+    for role in ("expert", "medium", "medium_replay"):
+        file = folder / manifest[role]["file"]
+        if not file.is_file():
+            raise DataError(f"behaviour policy missing: {file} not found")
+        if sha256_file(file) != manifest[role]["sha256"]:
+            raise DataError(f"{file}: sha256 differs from the one in {path}")
+    manifest["dir"] = str(folder)
+    return manifest
+
+
+# =============================================================================== datasets
+
+
+def dataset_episode_seeds(kind: str, seed: int, episode: int) -> tuple[int, np.random.Generator]:
+    """The reset seed and the action-noise generator of dataset episode ``episode``."""
+    k = _KIND_INDEX[kind]
+    reset = int(np.random.SeedSequence([_SEED_TAG, k, int(seed), int(episode), 0]).generate_state(1)[0])
+    return reset, np.random.default_rng(np.random.SeedSequence([_SEED_TAG, k, int(seed), int(episode), 1]))
+
+
+@dataclass
+class _Episode:
+    arrays: dict[str, np.ndarray]
+    length: int
+
+
+def collect(task: str, kind: str, size: int, seed: int = 0, actor: TanhGaussianActor | None = None,
+            n_envs: int = 32, env_kwargs: dict[str, Any] | None = None,
+            progress: bool = False) -> dict[str, np.ndarray]:
+    """Collect whole episodes with a policy (or uniform random actions) over lockstep envs.
+
+    Episode ``j`` resets with ``dataset_episode_seeds(kind, seed, j)``'s seed and draws its noise
+    (the Gaussian noise of a sampled action, or the uniform random action) from its own generator.
+    Lanes start episodes 0, 1, 2, ... in order and stop starting them once the steps taken reach
+    ``size``; the result is the longest prefix of episodes whose total length is at most
+    ``size``. One batched policy forward per step over all ``n_envs`` lanes (a fixed batch shape,
+    so the floating-point results do not depend on how many lanes are busy).
+
+    Args:
+      task, kind: the task key and the dataset kind (``kind`` only selects the seeds).
+      size: the most samples to keep.
+      seed: the dataset seed.
+      actor: a ``K = 1`` tanh-Gaussian policy (actions sampled, like D4RL); None: uniform actions.
+      n_envs: lockstep lanes.
+
+    Returns:
+      ``observations``, ``actions``, ``rewards``, ``terminals``, ``timeouts``,
+      ``next_observations``, ``qpos``, ``qvel`` and, with an actor, ``action_log_probs``.
+
+    Raises:
+      DataError: not even one whole episode fits in ``size``.
+    """
+    from tqdm.auto import tqdm
+
+    info = _task_info(task)
+    envs = LockstepEnvs(info.gym_id, n_envs, env_kwargs)
+    T, A, O = envs.max_steps or 1000, info.act_dim, info.obs_dim
+    nq, nv = envs.raw[0].data.qpos.size, envs.raw[0].data.qvel.size
+    lane = {"observations": np.zeros((n_envs, T, O), np.float32),
+            "next_observations": np.zeros((n_envs, T, O), np.float32),
+            "actions": np.zeros((n_envs, T, A), np.float32),
+            "rewards": np.zeros((n_envs, T), np.float32),
+            "terminals": np.zeros((n_envs, T), bool), "timeouts": np.zeros((n_envs, T), bool),
+            "qpos": np.zeros((n_envs, T, nq), np.float32), "qvel": np.zeros((n_envs, T, nv), np.float32)}
+    if actor is not None:
+        lane["action_log_probs"] = np.zeros((n_envs, T), np.float32)
+    obs = np.zeros((n_envs, O), np.float64)
+    ep_of = np.full(n_envs, -1)
+    rngs: list[np.random.Generator | None] = [None] * n_envs
+    done: dict[int, _Episode] = {}
+    steps_taken, next_episode = 0, 0
+
+    def start(i: int) -> None:
+        nonlocal next_episode
+        if steps_taken >= size:
+            ep_of[i] = -1
+            return
+        reset_seed, rngs[i] = dataset_episode_seeds(kind, seed, next_episode)
+        obs[i] = envs.reset(i, reset_seed)
+        ep_of[i] = next_episode
+        next_episode += 1
+
+    for i in range(n_envs):
+        start(i)
+    bar = tqdm(total=size, unit="step", disable=not progress, desc=f"{info.env} {kind}", smoothing=0.05)
+    noise = np.zeros((n_envs, A), np.float32)
+    try:
+        while (ep_of >= 0).any():
+            active = np.flatnonzero(ep_of >= 0)
+            if actor is not None:
+                for i in active:
+                    noise[i] = rngs[i].standard_normal(A, dtype=np.float32)
+                with torch.no_grad():
+                    mean, log_std = actor.distribution(torch.from_numpy(obs.astype(np.float32)).unsqueeze(0))
+                    pre = mean + torch.exp(log_std) * torch.from_numpy(noise).unsqueeze(0)
+                    logp = tanh_gaussian_log_prob(pre, mean, log_std)[0].numpy()
+                    actions = (actor.max_action * torch.tanh(pre))[0].numpy()
+            else:
+                actions = np.zeros((n_envs, A), np.float32)
+                for i in active:
+                    actions[i] = rngs[i].uniform(-1.0, 1.0, A).astype(np.float32)
+            for i in active:
+                t = envs.t[i]
+                data = envs.raw[i].data
+                lane["observations"][i, t] = obs[i]
+                lane["qpos"][i, t], lane["qvel"][i, t] = data.qpos, data.qvel
+                lane["actions"][i, t] = actions[i]
+                if actor is not None:
+                    lane["action_log_probs"][i, t] = logp[i]
+                next_obs, reward, terminated, truncated = envs.step(i, lane["actions"][i, t])
+                lane["rewards"][i, t], lane["next_observations"][i, t] = reward, next_obs
+                lane["terminals"][i, t], lane["timeouts"][i, t] = terminated, truncated
+                obs[i] = next_obs
+                steps_taken += 1
+                if terminated or truncated:
+                    n = t + 1
+                    done[int(ep_of[i])] = _Episode({k: v[i, :n].copy() for k, v in lane.items()}, n)
+                    bar.update(n)
+                    start(i)
+    finally:
+        bar.close()
+        envs.close()
+    kept, total = [], 0
+    for j in range(len(done)):
+        if total + done[j].length > size:
+            break
+        kept.append(done[j])
+        total += done[j].length
+    if not kept:
+        raise DataError(f"size: {size} samples hold no whole episode of {info.env} "
+                        f"(the first has {done[0].length} steps)")
+    return {k: np.concatenate([e.arrays[k] for e in kept]) for k in kept[0].arrays}
+
+
+_MAIN = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
+
+
+def _split(arrays: Mapping[str, np.ndarray]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    main = {k: arrays[k] for k in _MAIN}
+    infos = {k: v for k, v in arrays.items() if k not in _MAIN}
+    return main, infos
+
+
+def _episode_returns(arrays: Mapping[str, np.ndarray]) -> np.ndarray:
+    ends = np.flatnonzero(arrays["terminals"] | arrays["timeouts"]) + 1
+    csum = np.concatenate([[0.0], np.cumsum(arrays["rewards"], dtype=np.float64)])
+    starts = np.concatenate([[0], ends[:-1]])
+    return csum[ends] - csum[starts]
+
+
+def _policy_metadata(behaviour: Mapping[str, Any], role: str) -> dict[str, Any]:
+    entry = behaviour[role]
+    return {f"{role}_policy": f"{behaviour['task']}/{entry['file']}",
+            f"{role}_policy_sha256": entry["sha256"],
+            f"{role}_policy_env_step": int(entry["env_step"]),
+            f"{role}_policy_return": float(entry["return_sampled"]["mean"])}
+
+
+def generate_arrays(name: str, size: int = 1_000_000, seed: int = 0,
+                    behaviour_dir: str | os.PathLike = DEFAULT_BEHAVIOUR_DIR, n_envs: int = 32,
+                    progress: bool = False, cache: dict | None = None
+                    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The arrays and metadata of one of our datasets, without writing anything.
+
+    ``cache`` (a dict) keeps the medium and expert arrays so that medium-expert reuses them.
+    See ``make_dataset`` for the arguments.
+    """
+    from znsac.data import parse_dataset_name
+
+    parsed = parse_dataset_name(name)
+    if parsed.source != "znsac":
+        raise DataError(f"dataset {name!r}: D4RL's datasets are downloaded, not generated; "
+                        f"ours are named znsac-{parsed.env}-{parsed.kind}-v5")
+    if not (isinstance(size, int) and size >= 1):
+        raise ConfigError(f"size: must be an integer >= 1, got {size!r}")
+    if not (isinstance(n_envs, int) and n_envs >= 1):
+        raise ConfigError(f"n_envs: must be an integer >= 1, got {n_envs!r}")
+    info, kind = parsed.task, parsed.kind
+    meta: dict[str, Any] = {"env_id": info.gym_id, "env_name": info.env, "kind": kind,
+                            "dataset": parsed.name, "seed": int(seed), "size_requested": int(size),
+                            "n_envs": int(n_envs), "generator_version": GENERATOR_VERSION,
+                            **{f"{k}_version": v for k, v in versions().items()}}
+    env_kwargs: dict[str, Any] = {}
+    if kind == "random":
+        arrays = collect(info.env, kind, size, seed, None, n_envs, env_kwargs, progress)
+        meta["algorithm"] = "uniform random actions in [-1, 1]"
+    else:
+        behaviour = load_behaviour(info.env, behaviour_dir)
+        env_kwargs = behaviour.get("env_kwargs") or {}
+        folder = Path(behaviour["dir"])
+        meta["algorithm"] = "SAC (znsac.agents, Config(algo='sac')), actions sampled"
+        if kind in ("medium", "expert"):
+            key = (info.env, kind, size, seed, n_envs, behaviour[kind]["sha256"])
+            if cache is not None and key in cache:
+                arrays = cache[key]
+            else:
+                actor = load_policy(folder / behaviour[kind]["file"])
+                arrays = collect(info.env, kind, size, seed, actor, n_envs, env_kwargs, progress)
+                if cache is not None:
+                    cache[key] = arrays
+            meta.update(_policy_metadata(behaviour, kind))
+            meta["behaviour_policy"] = meta[f"{kind}_policy"]
+            meta["behaviour_policy_sha256"] = meta[f"{kind}_policy_sha256"]
+            meta["iteration"] = meta[f"{kind}_policy_env_step"]
+        elif kind == "medium-expert":
+            parts = [generate_arrays(f"znsac-{info.env}-{k}-v5", size, seed, behaviour_dir, n_envs,
+                                     progress, cache if cache is not None else {})[0] for k in ("medium", "expert")]
+            arrays = {k: np.concatenate([parts[0][k], parts[1][k]]) for k in parts[0]}
+            meta.update(_policy_metadata(behaviour, "medium"))
+            meta.update(_policy_metadata(behaviour, "expert"))
+            meta["behaviour_policy"] = f"{meta['medium_policy']} + {meta['expert_policy']}"
+            meta["behaviour_policy_sha256"] = f"{meta['medium_policy_sha256']} + {meta['expert_policy_sha256']}"
+            meta["note"] = "medium followed by expert, each generated as its own dataset (size each)"
+        else:  # medium-replay
+            replay_file = folder / behaviour["medium_replay"]["file"]
+            with np.load(replay_file, allow_pickle=False) as z:
+                actions, seeds, lengths = z["actions"], z["seeds"], z["lengths"]
+            keep = int(np.searchsorted(np.cumsum(lengths), size, side="right"))
+            if keep == 0:
+                raise DataError(f"size: {size} samples hold no whole episode of {info.env} medium-replay")
+            full = keep == len(lengths)
+            arrays = replay_episodes(info.env, seeds[:keep], lengths[:keep],
+                                     actions[: int(lengths[:keep].sum())], env_kwargs, progress,
+                                     f"{info.env} medium-replay")
+            entry = behaviour["medium_replay"]
+            if full and (_sha256_array(arrays["rewards"]) != entry["rewards_sha256"]
+                         or _sha256_array(arrays["observations"]) != entry["observations_sha256"]):
+                raise DataError(f"{replay_file}: re-simulation does not reproduce the recorded rewards/"
+                                f"observations (different MuJoCo build?)")
+            meta.update({"behaviour_policy": f"{info.env}/{entry['file']}",
+                         "behaviour_policy_sha256": entry["sha256"],
+                         "iteration": int(entry["env_step"]),
+                         "note": "the SAC run's replay buffer up to the medium snapshot's step, "
+                                 "complete episodes only, re-simulated from actions and reset seeds"})
+        if kind in ("medium", "expert"):
+            meta["behaviour_return_measured"] = meta[f"{kind}_policy_return"]
+    meta["env_kwargs_json"] = json.dumps(env_kwargs, sort_keys=True)
+    from znsac.data import array_hash
+
+    main, _ = _split(arrays)
+    returns = _episode_returns(arrays)
+    meta.update({"array_hash": array_hash(main), "samples": int(arrays["rewards"].shape[0]),
+                 "episodes": int(returns.size), "return_mean": float(returns.mean()),
+                 "return_std": float(returns.std())})
+    return arrays, meta
+
+
+def make_dataset(
+    name: str,
+    out_dir: str | os.PathLike = DEFAULT_DATASET_DIR,
+    size: int = 1_000_000,
+    seed: int = 0,
+    progress: bool = True,
+    behaviour_dir: str | os.PathLike = DEFAULT_BEHAVIOUR_DIR,
+    manifest: str | os.PathLike | None = DEFAULT_MANIFEST,
+    n_envs: int = 32,
+    threads: int = 1,
+    _cache: dict | None = None,
+) -> Path:
+    """Generate one of our D4RL-style datasets and write it with ``znsac.data.write_d4rl``.
+
+    Kinds, as D4RL: ``random`` -- uniform random actions; ``medium`` and ``expert`` -- actions
+    *sampled* from the behaviour policy; ``medium-replay`` -- the SAC run's buffer up to the
+    medium snapshot, re-simulated from its stored actions and reset seeds (its size is that of
+    the buffer, at most ``size``); ``medium-expert`` -- the medium dataset followed by the expert
+    dataset, each of ``size`` (2M samples for the default, as D4RL's).
+
+    Whole episodes only, at most ``size`` samples (see ``collect``). Keys: ``observations``,
+    ``actions``, ``rewards``, ``terminals``, ``timeouts``, ``next_observations`` (all float32 or
+    bool), ``infos/qpos``, ``infos/qvel`` (float32, the state before the action),
+    ``infos/action_log_probs`` (policy kinds except medium-replay, whose mixed behaviour is not
+    recorded), and ``metadata/*``: env id and kwargs (json), kind, seed, generator and package
+    versions, the behaviour policy file(s) and sha256, their measured return, ``array_hash``, the
+    dataset's own return mean/std, and the policy weights under ``metadata/policy/*``.
+
+    Deterministic: the same name, size, seed, n_envs, behaviour files and package versions give
+    identical arrays (``array_hash``) and identical file bytes.
+
+    Args:
+      name: ``znsac-hopper-medium-v5``, ``hopper-medium``, ... (``znsac.data.parse_dataset_name``).
+      out_dir: where the file (``znsac_hopper_medium-v5.hdf5``) is written.
+      size: the most samples (per part for medium-expert).
+      seed: dataset seed (episode reset seeds and action noise; see ``dataset_episode_seeds``).
+      progress: show a tqdm bar.
+      behaviour_dir: where ``select_policies`` wrote the behaviour artefacts.
+      manifest: the manifest to update with this dataset's entry (None: leave it).
+      n_envs: lockstep lanes (part of what fixes the arrays: it is recorded).
+      threads: torch threads for the policy forward.
+
+    Returns:
+      The written path.
+
+    Raises:
+      DataError: a D4RL name, an unknown task/kind, missing behaviour artefacts (the path is named).
+      ConfigError: a bad size or n_envs.
+    """
+    from znsac.data import parse_dataset_name, write_d4rl
+
+    _set_threads(threads)
+    t0 = time.perf_counter()
+    arrays, meta = generate_arrays(name, size, seed, behaviour_dir, n_envs, progress, _cache)
+    meta["generation_s"] = 0.0  # filled in the manifest only: the file's bytes stay deterministic
+    parsed = parse_dataset_name(name)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / parsed.filename
+    main, infos = _split(arrays)
+    file_meta = {k: v for k, v in meta.items() if k != "generation_s"}
+    if parsed.kind in ("medium", "expert"):
+        actor = load_policy(Path(load_behaviour(parsed.env, behaviour_dir)["dir"]) / f"{parsed.kind}.npz")
+        file_meta["policy"] = {k: v.numpy()[0] for k, v in actor.state_dict().items()}
+    write_d4rl(path, main, metadata=file_meta, infos=infos)
+    elapsed = time.perf_counter() - t0
+    if progress:
+        print(f"{path}: {meta['samples']:,} samples, {meta['episodes']} episodes, return "
+              f"{meta['return_mean']:.1f} +- {meta['return_std']:.1f}, {elapsed:.1f} s "
+              f"({meta['samples'] / elapsed:,.0f} samples/s)")
+    if manifest is not None:
+        update_manifest(manifest, datasets={parsed.name: _manifest_entry(parsed, path, meta, behaviour_dir,
+                                                                         elapsed)})
+    return path
+
+
+def _manifest_entry(parsed, path: Path, meta: Mapping[str, Any], behaviour_dir, elapsed: float) -> dict[str, Any]:
+    from znsac.scores import D4RL_REF_SCORES, d4rl_normalized_score
+
+    ref_min, ref_max = D4RL_REF_SCORES[parsed.env]
+    made_from = {}
+    for key in ("medium_policy", "expert_policy"):
+        if key in meta:
+            made_from[meta[key]] = meta[f"{key}_sha256"]
+    if parsed.kind == "medium-replay":
+        made_from[meta["behaviour_policy"]] = meta["behaviour_policy_sha256"]
+    return {
+        "file": parsed.filename, "env_id": meta["env_id"], "kind": parsed.kind,
+        "samples": meta["samples"], "episodes": meta["episodes"], "size_requested": meta["size_requested"],
+        "seed": meta["seed"], "n_envs": meta["n_envs"], "generator_version": meta["generator_version"],
+        "return_mean": meta["return_mean"], "return_std": meta["return_std"],
+        "normalized_d4rl_mean": float(d4rl_normalized_score(parsed.env, meta["return_mean"])),
+        "normalized_d4rl_std": float(100.0 * meta["return_std"] / (ref_max - ref_min)),
+        "array_hash": meta["array_hash"], "file_sha256": sha256_file(path),
+        "made_from": made_from, "versions": versions(), "generation_s": round(elapsed, 1),
+    }
+
+
+# =============================================================================== manifest
+
+
+def update_manifest(path: str | os.PathLike = DEFAULT_MANIFEST, datasets: Mapping[str, Any] | None = None,
+                    tasks: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Merge dataset and task entries into the manifest (json, sorted keys, written atomically).
+
+    Layout: ``{"datasets": {name: {file, samples, episodes, return_mean/std, normalized_d4rl_*,
+    array_hash, file_sha256, made_from, seed, n_envs, ...}}, "tasks": {task: {env_id,
+    random, expert_sampled, expert_det, expert_is, ...}}}``.
+    """
+    path = Path(path)
+    current = json.loads(path.read_text()) if path.is_file() else {}
+    current.setdefault("datasets", {}).update(datasets or {})
+    current.setdefault("tasks", {}).update(tasks or {})
+    current["generator_version"] = GENERATOR_VERSION
+    _write_json(path, current)
+    return current
+
+
+def task_references(task: str, behaviour_dir: str | os.PathLike = DEFAULT_BEHAVIOUR_DIR) -> dict[str, Any]:
+    """The manifest's ``tasks`` entry of a task: our reference returns and the behaviour files."""
+    b = load_behaviour(task, behaviour_dir)
+    return {"env_id": b["env_id"], **b["references"],
+            "expert_env_step": b["expert"]["env_step"], "medium_env_step": b["medium"]["env_step"],
+            "medium_return_sampled": b["medium"]["return_sampled"],
+            "files": {f"{b['task']}/{b[r]['file']}": b[r]["sha256"] for r in ("expert", "medium", "medium_replay")}}
+
+
+def make_all(out_dir: str | os.PathLike = DEFAULT_DATASET_DIR, size: int = 1_000_000, seed: int = 0,
+             behaviour_dir: str | os.PathLike = DEFAULT_BEHAVIOUR_DIR,
+             manifest: str | os.PathLike = DEFAULT_MANIFEST, tasks: Sequence[str] | None = None,
+             kinds: Sequence[str] | None = None, n_envs: int = 32, threads: int = 1,
+             progress: bool = True) -> dict[str, list[str]]:
+    """Make every dataset (4 tasks x 5 kinds) and update the manifest.
+
+    ``random`` needs no behaviour policy and is always made; the other kinds of a task whose
+    behaviour artefacts are missing are skipped with a message naming the path looked at.
+
+    Returns:
+      ``{"made": [names], "skipped": [names]}``.
+    """
+    from znsac.data import KINDS, TASKS
+
+    made, skipped = [], []
+    for task in tasks or list(TASKS):
+        _task_info(task)
+        cache: dict = {}
+        try:
+            update_manifest(manifest, tasks={task: task_references(task, behaviour_dir)})
+            missing = None
+        except DataError as err:
+            missing = str(err)
+        for kind in kinds or KINDS:
+            if kind not in KINDS:
+                raise DataError(f"kind {kind!r}: unknown; allowed: {', '.join(KINDS)}")
+            name = f"znsac-{task}-{kind}-v5"
+            if kind != "random" and missing:
+                print(f"skipping {name}: {missing}")
+                skipped.append(name)
+                continue
+            make_dataset(name, out_dir, size, seed, progress, behaviour_dir, manifest, n_envs, threads, cache)
+            made.append(name)
+    return {"made": made, "skipped": skipped}
+
+
+def verify(name: str, manifest: str | os.PathLike = DEFAULT_MANIFEST,
+           behaviour_dir: str | os.PathLike = DEFAULT_BEHAVIOUR_DIR, progress: bool = True,
+           threads: int = 1) -> dict[str, Any]:
+    """Regenerate a dataset in memory and compare its ``array_hash`` with the manifest's.
+
+    Returns:
+      ``{"name", "array_hash", "ok": True}``.
+
+    Raises:
+      DataError: the dataset is not in the manifest, its behaviour files changed, or the hashes
+        differ.
+    """
+    from znsac.data import parse_dataset_name
+
+    parsed = parse_dataset_name(name)
+    path = Path(manifest)
+    entries = json.loads(path.read_text()).get("datasets", {}) if path.is_file() else {}
+    if parsed.name not in entries:
+        raise DataError(f"dataset {parsed.name!r}: not in {path}")
+    entry = entries[parsed.name]
+    _set_threads(threads)
+    _, meta = generate_arrays(parsed.name, entry["size_requested"], entry["seed"], behaviour_dir,
+                              entry["n_envs"], progress)
+    if meta["array_hash"] != entry["array_hash"]:
+        raise DataError(f"dataset {parsed.name!r}: regenerated array hash {meta['array_hash'][:12]} differs "
+                        f"from the manifest's {entry['array_hash'][:12]} (package versions then "
+                        f"{entry.get('versions')}, now {versions()})")
+    return {"name": parsed.name, "array_hash": meta["array_hash"], "ok": True}
+
+
+__all__ = [
+    "GENERATOR_VERSION", "ReplayBuffer", "collect", "dataset_episode_seeds", "generate_arrays",
+    "load_behaviour", "load_policy", "load_run", "make_all", "make_dataset", "random_returns",
+    "replay_episodes", "save_policy", "select_policies", "sha256_file", "task_references",
+    "train_behaviour", "train_episode_seed", "update_manifest", "verify", "versions",
+]
