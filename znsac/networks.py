@@ -62,7 +62,12 @@ class StackedLinear(nn.Module):
 
 
 class StackedMLP(nn.Module):
-    """ReLU MLP of ``StackedLinear`` layers (no activation after the last)."""
+    """ReLU MLP of ``StackedLinear`` layers (no activation after the last).
+
+    The output is cast back to the parameters' dtype, so that under ``torch.autocast`` (bf16
+    matmuls) everything after the network -- tanh, the Gaussian noise, log-probabilities and the
+    losses -- is computed in fp32; without autocast the cast is a no-op.
+    """
 
     def __init__(self, generators: Sequence[torch.Generator], sizes: Sequence[int]):
         super().__init__()
@@ -75,7 +80,7 @@ class StackedMLP(nn.Module):
             x = layer(x)
             if i < len(self.layers) - 1:
                 x = torch.relu(x)
-        return x
+        return x.to(self.layers[-1].weight.dtype)
 
 
 class DeterministicActor(nn.Module):
