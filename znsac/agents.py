@@ -1,0 +1,616 @@
+r"""The agents: TD3-BC, SAC-BC, ZNSAC-BC and online SAC, as thin wiring of ``znsac.equations``.
+
+Each agent holds ``K`` independent agents stacked along a leading dimension (``znsac.networks``)
+and one ``torch.Generator`` per agent, seeded from its seed. The generator initialises that agent's
+networks (actor first, then critic; targets are copies) and then draws *all* its noise: TD3's
+target smoothing, SAC's samples. Every loss is a ``(K,)`` tensor, summed over agents before
+``backward``, and each network has one Adam over its stacked parameters; since Adam is
+element-wise, agent ``k`` of a stack trains exactly as a ``K = 1`` agent with seed ``seeds[k]``
+(up to float rounding; tested).
+
+An ``update`` reads top to bottom like Algorithm 1: the step counter, the critic step (eqs 10,
+11), and every ``policy_freq`` steps the actor step (eqs 5-9, 13), SAC's temperature step, and the
+soft target updates (eq 14). What moves when:
+
+=====================  ====================================  ====================================
+                       TD3-BC                                SAC-BC, ZNSAC-BC, sac
+=====================  ====================================  ====================================
+critic                 every update                          every update
+actor                  when ``steps % policy_freq == 0``     same (``policy_freq`` 1 by default)
+log alpha              --                                    on actor steps, if ``auto_alpha``
+critic target          on actor steps, after the actor       same
+actor target           on actor steps, after the actor       same, if ``target_actor`` (not sac)
+=====================  ====================================  ====================================
+
+Gradients: the critic step computes its target without gradient, so it never touches the actor;
+the actor step runs the critic with its parameters frozen (``requires_grad`` off), so the critic's
+parameters and ``.grad`` are left exactly as the critic step left them, and the critic's weight
+gradients are not even computed. ``alpha`` enters the critic and actor steps detached.
+
+Metrics (``update``'s return) are detached ``(K,)`` tensors; nothing on this path calls
+``.item()`` or numpy, so an update never synchronises with an accelerator:
+
+- every update: ``critic_loss`` (the loss the critic stepped on: the original's sum of the two
+  MSEs for TD3-BC, eq. 10 with its 1/2 for the SAC family), ``q_mean`` (mean of both heads'
+  :math:`Q(s, a)` at the data actions), ``actor_updated`` (1.0 if this update had an actor
+  step), and for the SAC family ``alpha`` (the temperature this update used);
+- from the actor step: ``actor_loss``, ``bc_mse`` (:math:`\mathrm{mean}(\hat a - a)^2` over
+  batch and action dims), ``rl_weight`` (the effective weight of the mean Q in the loss:
+  :math:`\lambda` for ``mean_abs``, :math:`\rho/(\sigma_Q + \epsilon)` for ``zscore``,
+  :math:`\rho` for ``none``), ``q_pi_mean`` (mean of the critic's value in the RL term, Q1 or
+  :math:`\min(Q_1, Q_2)`, at the policy's action), and for the SAC family ``entropy``
+  (:math:`-\mathrm{mean} \log\pi`), ``soft_q_mu``, ``soft_q_sigma`` (batch mean and population
+  std of :math:`Q^\alpha`, the z-score's :math:`\mu, \sigma`). On an update without an actor
+  step (TD3-BC's odd steps) these are the *last* actor step's values, NaN before the first one.
+  Note that ZNSAC-BC's ``actor_loss`` equals its ``bc_mse`` up to rounding: the z-scores of a
+  batch average to exactly 0.
+- with ``diagnostics=True``: ``DIAGNOSTICS`` (see ``section4_diagnostics``), from this update's
+  actor step, or, on an update without one, from the same tensors computed without stepping
+  anything (and with the generators restored), so asking for them never changes training.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+from collections.abc import Iterable, Sequence
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from znsac.config import Config
+from znsac.equations import (
+    critic_loss,
+    paper_eq4_gradient,
+    rl_bc_action_gradient,
+    rl_bc_actor_loss,
+    sacbc_lambda,
+    sign_agreement,
+    smoothed_target_action,
+    soft_q,
+    soft_td_target,
+    soft_update,
+    td3_target,
+    td3bc_lambda,
+    temperature_loss,
+    znsac_actor_loss,
+    zscore,
+)
+from znsac.errors import ConfigError
+from znsac.networks import DeterministicActor, TanhGaussianActor, TwinCritic, make_generators
+
+#: Keys of the metrics every update returns (the SAC family adds ``SAC_METRICS``).
+METRICS = ("critic_loss", "q_mean", "actor_loss", "bc_mse", "rl_weight", "q_pi_mean", "actor_updated")
+SAC_METRICS = ("alpha", "entropy", "soft_q_mu", "soft_q_sigma")
+#: Keys added by ``update(batch, diagnostics=True)``: the quantities of the paper's Section 4.
+DIAGNOSTICS = ("dq_da_abs_mean", "sign_agree_exact", "sign_agree_eq4", "pi_minus_a_mean",
+               "pi_minus_a_std", "pi_minus_a_q10", "pi_minus_a_q50", "pi_minus_a_q90", "half_lam")
+#: The metrics an actor step produces (carried over to the updates without one).
+_ACTOR_METRICS = ("actor_loss", "bc_mse", "rl_weight", "q_pi_mean")
+
+
+class Batch(NamedTuple):
+    """A mini-batch for ``K`` agents: every field ``(K, B, ...)``, float32, on the agent's device.
+
+    ``obs``, ``next_obs``: ``(K, B, obs_dim)``; ``action``: ``(K, B, A)``; ``reward``, ``done``:
+    ``(K, B)``, ``done`` 1.0 where the episode terminated (not where it timed out).
+    """
+
+    obs: Tensor
+    action: Tensor
+    reward: Tensor
+    next_obs: Tensor
+    done: Tensor
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _adam(params: Iterable[Tensor], lr: float) -> torch.optim.Adam:
+    """Adam with torch's defaults; the fused kernel (element-wise, CPU and CUDA) is ~3x faster
+    than ``foreach`` on CPU for these sizes."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
+def _step(optimizer: torch.optim.Optimizer, loss: Tensor) -> None:
+    """One gradient step on the sum over agents of a ``(K,)`` loss."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.sum().backward()
+    optimizer.step()
+
+
+@contextlib.contextmanager
+def _frozen(params: Sequence[Tensor]):
+    """Inside the block, ``params`` take no gradient (the graph built there has no edge to them)."""
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)
+
+
+def _target_copy(net: nn.Module) -> nn.Module:
+    """A target network: a copy of ``net`` that never takes gradients."""
+    target = copy.deepcopy(net)
+    target.requires_grad_(False)
+    return target
+
+
+def first_head(critic: TwinCritic, obs: Tensor, action: Tensor) -> Tensor:
+    """``critic(obs, action)[:, 0]``, the original TD3-BC's ``critic.Q1``, computing only that head.
+
+    The first heads are members ``0, H, 2H, ...`` of the critic's fused stack (see
+    ``TwinCritic``); running only them halves the critic's cost in TD3-BC's actor step.
+
+    Args:
+      obs: ``(K, B, obs_dim)``; action: ``(K, B, A)``.
+    Returns:
+      ``(K, B)``.
+    """
+    x = torch.cat([obs, action], dim=-1)
+    layers = critic.net.layers
+    for i, layer in enumerate(layers):
+        x = torch.baddbmm(layer.bias[::critic.heads], x, layer.weight[::critic.heads])
+        if i < len(layers) - 1:
+            x = torch.relu(x)
+    return x.to(layers[-1].weight.dtype).squeeze(-1)
+
+
+def rl_bc_loss(q: Tensor, pi_action: Tensor, data_action: Tensor, *, rho: Tensor, normalization: str,
+               zscore_eps: float, bc_weight: float, lambda_fn=td3bc_lambda) -> tuple[Tensor, Tensor]:
+    r"""The RL-BC actor loss for one way of scaling its RL term, and the weight that term carries.
+
+    ``normalization``:
+
+    - ``"mean_abs"``: :math:`\lambda = \rho / \mathrm{mean}|Q|` by ``lambda_fn``: eq. (2)
+      ``td3bc_lambda`` for TD3-BC, eq. (7) ``sacbc_lambda`` on :math:`Q^\alpha` for SAC-BC (the
+      same arithmetic); loss ``rl_bc_actor_loss`` (eqs 1, 5);
+    - ``"zscore"``: ``znsac_actor_loss`` (eqs 8, 9); its effective weight is
+      :math:`\rho / (\sigma_Q + \epsilon)` (see ``equations.zscore``);
+    - ``"none"``: :math:`\lambda = \rho`.
+
+    ``bc_weight`` multiplies the BC term; at 1 the loss is exactly the equation's (same calls,
+    same floats), at 0 the BC term is left out.
+
+    Args:
+      q: ``(K, B)``, the Q (or :math:`Q^\alpha`) of the RL term at the policy's actions.
+      pi_action, data_action: ``(K, B, A)``.
+      rho: ``(K,)``.
+    Returns:
+      ``(loss (K,), rl_weight (K,))``, the weight detached.
+    """
+    if normalization == "mean_abs":
+        q_term, lam = q, lambda_fn(q, rho)
+        rl_weight = lam
+    elif normalization == "zscore":
+        q_term, lam = zscore(q, zscore_eps), rho
+        rl_weight = rho / (q.detach().std(-1, correction=0) + zscore_eps)
+    elif normalization == "none":
+        q_term, lam = q, rho
+        rl_weight = rho
+    else:
+        raise ConfigError(f"q_normalization: unknown value {normalization!r}")
+
+    if bc_weight == 1.0:
+        if normalization == "zscore":
+            loss = znsac_actor_loss(q, pi_action, data_action, rho, zscore_eps)
+        else:
+            loss = rl_bc_actor_loss(q_term, pi_action, data_action, lam)
+    else:
+        # The RL term alone: against its own (detached) action the BC term is exactly 0.
+        loss = rl_bc_actor_loss(q_term, pi_action, pi_action.detach(), lam)
+        if bc_weight != 0.0:
+            bc = rl_bc_actor_loss(torch.zeros_like(q), pi_action, data_action, 0.0)  # lam 0: BC alone
+            loss = loss + bc_weight * bc
+    return loss, rl_weight.detach()
+
+
+def section4_diagnostics(q: Tensor, pi_action: Tensor, data_action: Tensor, rl_weight: Tensor,
+                         bc_weight: float) -> dict[str, Tensor]:
+    r"""The quantities of the paper's Section 4 on one actor step, each ``(K,)``.
+
+    - ``dq_da``: :math:`\nabla_{\hat a} Q(s, \hat a)` at the policy's action, by autograd
+      through the critic (Q1 for TD3-BC, :math:`\min(Q_1, Q_2)` for the SAC family, without the
+      entropy term); reported as ``dq_da_abs_mean``, its mean :math:`|\cdot|`;
+    - ``sign_agree_exact``: ``sign_agreement`` of the true action-gradient of the loss being
+      minimised, ``rl_bc_action_gradient(dq_da, pi, a, lam, bc_scale=bc_weight / A)``, with
+      ``dq_da`` (``lam`` is the effective ``rl_weight``; ``bc_scale`` is ``1 / A`` offline);
+    - ``sign_agree_eq4``: the same for the printed eq. (4), ``paper_eq4_gradient``;
+    - ``pi_minus_a_{mean,std,q10,q50,q90}``: :math:`\hat a - a` over batch and action dims
+      (population std; quantiles linearly interpolated);
+    - ``half_lam``: :math:`\lambda / 2`, the fixed point of :math:`\hat a - a` Section 4 predicts.
+
+    Args:
+      q: ``(K, B)``, the critic's value at ``pi_action``, still attached to its graph.
+      pi_action: ``(K, B, A)``, the policy's action with its graph (the gradient is taken here).
+      data_action: ``(K, B, A)``.
+      rl_weight: ``(K,)``.
+    """
+    (dq_da,) = torch.autograd.grad(q.sum(), pi_action, retain_graph=True)
+    pi = pi_action.detach()
+    act_dim = pi.shape[-1]
+    exact = rl_bc_action_gradient(dq_da, pi, data_action, rl_weight, bc_scale=bc_weight / act_dim)
+    eq4 = paper_eq4_gradient(dq_da, pi, data_action, rl_weight)
+    diff = (pi - data_action).flatten(1)
+    levels = torch.tensor([0.1, 0.5, 0.9], dtype=diff.dtype, device=diff.device)
+    q10, q50, q90 = torch.quantile(diff, levels, dim=-1)
+    return {
+        "dq_da_abs_mean": dq_da.abs().mean((-2, -1)),
+        "sign_agree_exact": sign_agreement(exact, dq_da),
+        "sign_agree_eq4": sign_agreement(eq4, dq_da),
+        "pi_minus_a_mean": diff.mean(-1),
+        "pi_minus_a_std": diff.std(-1, correction=0),
+        "pi_minus_a_q10": q10,
+        "pi_minus_a_q50": q50,
+        "pi_minus_a_q90": q90,
+        "half_lam": rl_weight / 2,
+    }
+
+
+class _ActorTerms(NamedTuple):
+    """What an actor step computes before its backward."""
+
+    loss: Tensor          # (K,)
+    pi_action: Tensor     # (K, B, A), attached
+    q: Tensor             # (K, B), the critic's value at pi_action, attached
+    rl_weight: Tensor     # (K,)
+    log_prob: Tensor | None = None  # (K, B), SAC family
+    soft_q: Tensor | None = None    # (K, B), SAC family, detached
+
+
+# --------------------------------------------------------------------------- agents
+
+
+class Agent:
+    r"""What TD3-BC and the SAC family share: generators, precision, optimisers, checkpoints.
+
+    Attributes:
+      k: number of stacked agents.
+      config: the run's ``Config``.
+      steps: ``update`` calls so far (TD3-BC's ``total_it``).
+      rho: ``(K,)``, each agent's :math:`\rho`.
+      generators: one per agent.
+    """
+
+    def __init__(self, config: Config, obs_dim: int, act_dim: int, seeds: Sequence[int],
+                 device: str | torch.device, rho: Tensor, max_action: float):
+        self.config = config
+        self.k = len(seeds)
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.max_action = float(max_action)
+        self.device = torch.device(device)
+        self.rho = rho
+        self.steps = 0
+        self.generators = make_generators(seeds, self.device)
+        self._autocast_dtype = torch.bfloat16 if config.precision == "bf16" else None
+        self._actor_metrics = {name: torch.full((self.k,), math.nan, device=self.device)
+                               for name in _ACTOR_METRICS}
+
+    # ------------------------------------------------------------------ pieces
+
+    def _precision(self):
+        """The context of every network forward: bf16 autocast if ``precision == "bf16"``
+        (weights and optimiser states stay fp32; outputs come back fp32)."""
+        if self._autocast_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=self._autocast_dtype)
+
+    def _check_batch(self, batch: Batch) -> None:
+        b = batch.obs.shape[1] if batch.obs.ndim == 3 else -1
+        expected = {"obs": (self.k, b, self.obs_dim), "action": (self.k, b, self.act_dim),
+                    "reward": (self.k, b), "next_obs": (self.k, b, self.obs_dim), "done": (self.k, b)}
+        for name, shape in expected.items():
+            if tuple(getattr(batch, name).shape) != shape:
+                raise ValueError(f"batch.{name} has shape {tuple(getattr(batch, name).shape)}, expected {shape}")
+
+    def _diagnostics_without_update(self, batch: Batch, **kwargs) -> dict[str, Tensor]:
+        """Section 4 diagnostics on an update without an actor step: the actor step's tensors are
+        computed, nothing is stepped, and the generators are put back as they were, so that
+        asking for diagnostics never changes training."""
+        states = [g.get_state() for g in self.generators]
+        terms = self._actor_terms(batch, **kwargs)
+        diag = section4_diagnostics(terms.q, terms.pi_action, batch.action, terms.rl_weight, self.config.bc_weight)
+        for g, state in zip(self.generators, states):
+            g.set_state(state)
+        return diag
+
+    def _actor_step_metrics(self, terms: _ActorTerms, batch: Batch) -> dict[str, Tensor]:
+        pi = terms.pi_action.detach()
+        return {
+            "actor_loss": terms.loss.detach(),
+            "bc_mse": (pi - batch.action).pow(2).mean((-2, -1)),
+            "rl_weight": terms.rl_weight.expand(self.k).clone(),
+            "q_pi_mean": terms.q.detach().mean(-1),
+        }
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def _modules(self) -> dict[str, nn.Module | torch.optim.Optimizer | None]:
+        raise NotImplementedError
+
+    def state_dict(self) -> dict:
+        """Everything needed for an exact resume: networks, targets, optimisers, ``log_alpha``,
+        the step counter, every generator's state and the carried actor metrics."""
+        d = {name: (m.state_dict() if m is not None else None) for name, m in self._modules().items()}
+        d.update(
+            algo=self.config.algo,
+            k=self.k,
+            steps=self.steps,
+            rho=self.rho.clone(),
+            generators=[g.get_state() for g in self.generators],
+            actor_metrics={n: t.clone() for n, t in self._actor_metrics.items()},
+            config=self.config.to_dict(),
+        )
+        return d
+
+    def load_state_dict(self, d: dict) -> None:
+        """Restore ``state_dict()``'s output (from an agent of the same algorithm and ``K``)."""
+        if d.get("algo") != self.config.algo or d.get("k") != self.k:
+            raise ConfigError(f"checkpoint: made by a {d.get('algo')} agent with K={d.get('k')}, "
+                              f"cannot load into a {self.config.algo} agent with K={self.k}")
+        for name, m in self._modules().items():
+            if m is not None:
+                m.load_state_dict(d[name])
+        self.steps = int(d["steps"])
+        self.rho = d["rho"].to(self.device).clone()
+        for g, state in zip(self.generators, d["generators"], strict=True):
+            g.set_state(state.cpu())
+        self._actor_metrics = {n: t.to(self.device).clone() for n, t in d["actor_metrics"].items()}
+
+    def update(self, batch: Batch, diagnostics: bool = False) -> dict[str, Tensor]:
+        raise NotImplementedError
+
+    def act(self, obs: Tensor, deterministic: bool = True) -> Tensor:
+        raise NotImplementedError
+
+
+class TD3BCAgent(Agent):
+    r"""TD3-BC exactly as sfujim/TD3_BC's ``train()`` (Fujimoto & Gu 2021), ``K`` at a time.
+
+    One ``update``:
+
+    1. ``steps += 1`` (the original's ``total_it``, incremented first);
+    2. critic step, every update: :math:`a' = ` ``smoothed_target_action(actor_target(s'))``,
+       :math:`y = ` ``td3_target`` (clipped double Q), loss ``mse(Q1, y) + mse(Q2, y)`` as the
+       original, which is ``2 * critic_loss`` (eq. 10 has the 1/2);
+    3. when ``steps % policy_freq == 0``: actor step on ``rl_bc_loss`` with
+       :math:`Q = Q_1(s, \pi(s))` (``q_normalization`` ``mean_abs``: the original's
+       :math:`\lambda = \rho / \mathrm{mean}|Q_1|`; ``zscore``: eq. (9) on :math:`Q_1`; ``none``:
+       :math:`\lambda = \rho`), then both targets soft-updated with ``tau`` (eq. 14). On other
+       updates the targets do not move.
+    """
+
+    def __init__(self, config: Config, obs_dim: int, act_dim: int, seeds: Sequence[int], device, rho, max_action):
+        super().__init__(config, obs_dim, act_dim, seeds, device, rho, max_action)
+        hidden = (config.hidden,) * config.depth
+        self.actor = DeterministicActor(self.generators, obs_dim, act_dim, hidden, self.max_action)
+        self.critic = TwinCritic(self.generators, obs_dim, act_dim, hidden)
+        self.actor_target = _target_copy(self.actor)
+        self.critic_target = _target_copy(self.critic)
+        self.actor_opt = _adam(self.actor.parameters(), config.actor_lr)
+        self.critic_opt = _adam(self.critic.parameters(), config.critic_lr)
+        self._actor_params = list(self.actor.parameters())
+        self._critic_params = list(self.critic.parameters())
+        self._actor_target_params = list(self.actor_target.parameters())
+        self._critic_target_params = list(self.critic_target.parameters())
+
+    def _modules(self):
+        return {"actor": self.actor, "critic": self.critic, "actor_target": self.actor_target,
+                "critic_target": self.critic_target, "actor_opt": self.actor_opt, "critic_opt": self.critic_opt}
+
+    def update(self, batch: Batch, diagnostics: bool = False) -> dict[str, Tensor]:
+        """One TD3-BC iteration; see the class docstring. Returns ``METRICS`` (and ``DIAGNOSTICS``)."""
+        self._check_batch(batch)
+        cfg = self.config
+        self.steps += 1
+
+        # Critic: clipped double-Q target with target policy smoothing.
+        with torch.no_grad(), self._precision():
+            next_action = smoothed_target_action(self.actor_target(batch.next_obs), cfg.policy_noise,
+                                                 cfg.noise_clip, self.max_action, generator=self.generators)
+            q_next = self.critic_target(batch.next_obs, next_action)
+        target = td3_target(batch.reward, batch.done, q_next[:, 0], q_next[:, 1], cfg.gamma)
+        with self._precision():
+            q = self.critic(batch.obs, batch.action)
+        loss_c = 2.0 * critic_loss(q, target)  # = mse(Q1, y) + mse(Q2, y), the original's
+        _step(self.critic_opt, loss_c)
+        metrics = {"critic_loss": loss_c.detach(), "q_mean": q.detach().mean((-2, -1))}
+
+        # Delayed actor step, then both targets (only on actor steps).
+        actor_step = self.steps % cfg.policy_freq == 0
+        if actor_step:
+            terms = self._actor_terms(batch)
+            if diagnostics:
+                metrics |= section4_diagnostics(terms.q, terms.pi_action, batch.action, terms.rl_weight, cfg.bc_weight)
+            _step(self.actor_opt, terms.loss)
+            soft_update(target=self._critic_target_params, source=self._critic_params, tau=cfg.tau)
+            soft_update(target=self._actor_target_params, source=self._actor_params, tau=cfg.tau)
+            self._actor_metrics = self._actor_step_metrics(terms, batch)
+        elif diagnostics:
+            metrics |= self._diagnostics_without_update(batch)
+        metrics |= self._actor_metrics
+        metrics["actor_updated"] = torch.full((self.k,), float(actor_step), device=self.device)
+        return metrics
+
+    def _actor_terms(self, batch: Batch) -> _ActorTerms:
+        """The actor loss on :math:`Q_1(s, \\pi(s))`, with the critic frozen."""
+        with _frozen(self._critic_params), self._precision():
+            pi = self.actor(batch.obs)
+            q1 = first_head(self.critic, batch.obs, pi)
+        loss, rl_weight = rl_bc_loss(q1, pi, batch.action, rho=self.rho, normalization=self.config.q_normalization,
+                                     zscore_eps=self.config.zscore_eps, bc_weight=self.config.bc_weight)
+        return _ActorTerms(loss, pi, q1, rl_weight)
+
+    @torch.no_grad()
+    def act(self, obs: Tensor, deterministic: bool = True) -> Tensor:
+        """``pi(s)``: ``(K, N, obs_dim) -> (K, N, A)``. TD3-BC's policy is deterministic only."""
+        if not deterministic:
+            raise ValueError("TD3-BC's actor is deterministic: act(obs, deterministic=False) is not defined")
+        with self._precision():
+            return self.actor(obs)
+
+
+class SACBCAgent(Agent):
+    r"""SAC-BC (eqs 5-7), ZNSAC-BC (eqs 8-13, Algorithm 1) and, with ``algo="sac"``, plain SAC.
+
+    One ``update``, with :math:`\alpha = \exp(\log\alpha)` (or ``alpha_init`` if not
+    ``auto_alpha``) the same, detached, in every step of it:
+
+    1. ``steps += 1``;
+    2. critic step (eqs 10, 11), every update: :math:`a', \log\pi(a'|s')` sampled from the
+       target actor if ``target_actor`` (eq. 10) else from the current actor (standard SAC),
+       without gradient; next value :math:`\min(Q'_1, Q'_2)(s', a') - \alpha \log\pi(a'|s')`
+       (``soft_q``; the plain min if not ``entropy_in_target``); :math:`y = ` ``soft_td_target``;
+       loss ``critic_loss`` (eq. 10, with its 1/2, summed over the two heads);
+    3. when ``steps % policy_freq == 0`` (every update by default):
+
+       a. actor step: :math:`\hat a, \log\pi(\hat a|s)` sampled (reparameterised),
+          :math:`Q^\alpha = ` ``soft_q(min(Q1, Q2)(s, â), log π, α)`` (eq. 6), loss
+          ``rl_bc_loss`` on :math:`Q^\alpha`: ``mean_abs`` is SAC-BC's eqs (5, 7), ``zscore``
+          ZNSAC-BC's eqs (8, 9, 12), ``none`` :math:`\lambda = \rho`; the BC term compares the
+          sample :math:`\hat a` with the data action and is scaled by ``bc_weight``. For ``sac``
+          (``rho`` 1, ``none``, ``bc_weight`` 0) this is exactly SAC's
+          :math:`\mathrm{mean}(\alpha \log\pi - \min Q)`;
+       b. temperature step (if ``auto_alpha``): ``temperature_loss`` on the actor step's
+          log-probabilities, target entropy ``target_entropy`` or :math:`-|A|`, own Adam
+          (``alpha_lr``), :math:`\log\alpha` starting at :math:`\log` ``alpha_init``;
+       c. soft target updates (eq. 14) of the critic and, if ``target_actor``, of the actor.
+    """
+
+    def __init__(self, config: Config, obs_dim: int, act_dim: int, seeds: Sequence[int], device, rho, max_action):
+        super().__init__(config, obs_dim, act_dim, seeds, device, rho, max_action)
+        hidden = (config.hidden,) * config.depth
+        self.actor = TanhGaussianActor(self.generators, obs_dim, act_dim, hidden, self.max_action)
+        self.critic = TwinCritic(self.generators, obs_dim, act_dim, hidden)
+        self.actor_target = _target_copy(self.actor) if config.target_actor else None
+        self.critic_target = _target_copy(self.critic)
+        self.log_alpha = nn.Parameter(torch.full((self.k,), math.log(config.alpha_init), device=self.device))
+        self.target_entropy = float(config.target_entropy) if config.target_entropy is not None else -float(act_dim)
+        self.actor_opt = _adam(self.actor.parameters(), config.actor_lr)
+        self.critic_opt = _adam(self.critic.parameters(), config.critic_lr)
+        self.alpha_opt = _adam([self.log_alpha], config.alpha_lr) if config.auto_alpha else None
+        self._actor_params = list(self.actor.parameters())
+        self._critic_params = list(self.critic.parameters())
+        self._actor_target_params = list(self.actor_target.parameters()) if self.actor_target is not None else None
+        self._critic_target_params = list(self.critic_target.parameters())
+        self._actor_metrics |= {name: torch.full((self.k,), math.nan, device=self.device)
+                                for name in ("entropy", "soft_q_mu", "soft_q_sigma")}
+
+    def _modules(self):
+        return {"actor": self.actor, "critic": self.critic, "actor_target": self.actor_target,
+                "critic_target": self.critic_target, "actor_opt": self.actor_opt, "critic_opt": self.critic_opt,
+                "alpha_opt": self.alpha_opt}
+
+    def state_dict(self) -> dict:
+        d = super().state_dict()
+        d["log_alpha"] = self.log_alpha.detach().clone()
+        return d
+
+    def load_state_dict(self, d: dict) -> None:
+        super().load_state_dict(d)
+        with torch.no_grad():
+            self.log_alpha.copy_(d["log_alpha"])
+
+    def alpha(self) -> Tensor:
+        """``(K,)``, the current temperature, detached."""
+        if not self.config.auto_alpha:
+            return torch.full((self.k,), self.config.alpha_init, device=self.device)
+        return self.log_alpha.detach().exp()
+
+    def update(self, batch: Batch, diagnostics: bool = False) -> dict[str, Tensor]:
+        """One SAC-BC / ZNSAC-BC / SAC iteration; see the class docstring. Returns ``METRICS``,
+        ``SAC_METRICS`` (and ``DIAGNOSTICS``)."""
+        self._check_batch(batch)
+        cfg = self.config
+        self.steps += 1
+        alpha = self.alpha()
+
+        # Critic (eqs 10, 11): soft TD target from the target critic at a' ~ pi'(.|s').
+        next_actor = self.actor_target if cfg.target_actor else self.actor
+        with torch.no_grad(), self._precision():
+            next_action, next_log_prob = next_actor(batch.next_obs, generator=self.generators)
+            q_next = self.critic_target(batch.next_obs, next_action)
+        next_value = torch.minimum(q_next[:, 0], q_next[:, 1])
+        if cfg.entropy_in_target:
+            next_value = soft_q(next_value, next_log_prob, alpha)
+        target = soft_td_target(batch.reward, batch.done, next_value, cfg.gamma)
+        with self._precision():
+            q = self.critic(batch.obs, batch.action)
+        loss_c = critic_loss(q, target)
+        _step(self.critic_opt, loss_c)
+        metrics = {"critic_loss": loss_c.detach(), "q_mean": q.detach().mean((-2, -1)), "alpha": alpha}
+
+        # Actor (eqs 6-9, 12, 13), temperature, targets (eq 14).
+        actor_step = self.steps % cfg.policy_freq == 0
+        if actor_step:
+            terms = self._actor_terms(batch, alpha=alpha)
+            if diagnostics:
+                metrics |= section4_diagnostics(terms.q, terms.pi_action, batch.action, terms.rl_weight, cfg.bc_weight)
+            _step(self.actor_opt, terms.loss)
+            if cfg.auto_alpha:
+                _step(self.alpha_opt, temperature_loss(self.log_alpha, terms.log_prob, self.target_entropy))
+            soft_update(target=self._critic_target_params, source=self._critic_params, tau=cfg.tau)
+            if cfg.target_actor:
+                soft_update(target=self._actor_target_params, source=self._actor_params, tau=cfg.tau)
+            self._actor_metrics = self._actor_step_metrics(terms, batch) | {
+                "entropy": -terms.log_prob.detach().mean(-1),
+                "soft_q_mu": terms.soft_q.mean(-1),
+                "soft_q_sigma": terms.soft_q.std(-1, correction=0),
+            }
+        elif diagnostics:
+            metrics |= self._diagnostics_without_update(batch, alpha=alpha)
+        metrics |= self._actor_metrics
+        metrics["actor_updated"] = torch.full((self.k,), float(actor_step), device=self.device)
+        return metrics
+
+    def _actor_terms(self, batch: Batch, alpha: Tensor) -> _ActorTerms:
+        """The actor loss on :math:`Q^\\alpha` at a fresh sample, with the critic frozen."""
+        with _frozen(self._critic_params), self._precision():
+            pi, log_prob = self.actor(batch.obs, generator=self.generators)
+            q_pi = self.critic(batch.obs, pi)
+        q_min = torch.minimum(q_pi[:, 0], q_pi[:, 1])
+        q_alpha = soft_q(q_min, log_prob, alpha)
+        loss, rl_weight = rl_bc_loss(q_alpha, pi, batch.action, rho=self.rho, normalization=self.config.q_normalization,
+                                     zscore_eps=self.config.zscore_eps, bc_weight=self.config.bc_weight,
+                                     lambda_fn=sacbc_lambda)
+        return _ActorTerms(loss, pi, q_min, rl_weight, log_prob, q_alpha.detach())
+
+    @torch.no_grad()
+    def act(self, obs: Tensor, deterministic: bool = True) -> Tensor:
+        """``(K, N, obs_dim) -> (K, N, A)``: ``max_action * tanh(mean)`` if ``deterministic``,
+        else a sample drawn from each agent's own generator."""
+        with self._precision():
+            action, _ = self.actor(obs, generator=self.generators, deterministic=deterministic)
+        return action
+
+
+def make_agent(config: Config, obs_dim: int, act_dim: int, seeds: Sequence[int], device: str | torch.device = "cpu",
+               rho: float | Sequence[float] | None = None, max_action: float = 1.0) -> Agent:
+    """``K = len(seeds)`` independent agents of ``config.algo``, stacked.
+
+    Args:
+      config: the run's configuration (``algo`` picks the agent).
+      obs_dim, act_dim: the task's sizes.
+      seeds: one per agent; agent ``k`` is initialised from, and draws all its noise from, a
+        generator seeded with ``seeds[k]``.
+      device: where networks, generators and batches live.
+      rho: :math:`\\rho` for every agent (a float) or one per agent (a sequence of ``K``, for a
+        rho sweep in one process); default ``config.rho``.
+      max_action: the action bound (actions in ``[-max_action, max_action]``).
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ConfigError("seeds: need at least one seed")
+    rho_values = [float(config.rho)] * len(seeds) if rho is None else (
+        [float(rho)] * len(seeds) if isinstance(rho, (int, float)) else [float(r) for r in rho])
+    if len(rho_values) != len(seeds):
+        raise ConfigError(f"rho: got {len(rho_values)} values for {len(seeds)} agents")
+    if not all(math.isfinite(r) and r >= 0 for r in rho_values):
+        raise ConfigError(f"rho: must be finite numbers >= 0, got {rho_values}")
+    rho_t = torch.tensor(rho_values, dtype=torch.float32, device=device)
+    cls = SACBCAgent if config.is_stochastic else TD3BCAgent
+    return cls(config, obs_dim, act_dim, seeds, device, rho_t, max_action)
