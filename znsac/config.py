@@ -41,6 +41,9 @@ SILENT_CHOICES: dict[str, str] = {
     "q for lambda": "TD3-BC: lambda (eq 2) from Q1(s, pi(s)), as the original. SAC-BC and ZNSAC-BC: lambda (eq 7) and the z-score (eq 8) from the same Q^alpha that enters the RL term.",
     "soft Q in the actor loss": "Q^alpha = min(Q1, Q2)(s, pi(s)) - alpha log pi(s), as SAC's actor; TD3-BC uses Q1 only.",
     "zscore_eps": "1e-6 added to sigma in eq (8); the paper has none.",
+    "BC action (SAC family)": "the BC term compares the reparameterised sample a_hat ~ pi(.|s) with the data action (eq 4's a_hat), not the policy's mean.",
+    "temperature step": "after the actor step, on that step's log-probabilities; the critic and actor steps of one update use the same alpha, detached.",
+    "Section 4 diagnostics": "grad_a Q is taken of the critic's value (Q1 for TD3-BC, min(Q1, Q2) for the SAC family) at the policy's action, without the entropy term; lambda is the effective weight (rho / (sigma + eps) for the z-score).",
     "hidden, depth": "2 x 256 ReLU for every network, as TD3-BC.",
     "batch_size": "256, as TD3-BC.",
 }
