@@ -160,6 +160,22 @@ class TestSelectPolicies:
         assert "normalized_d4rl" in refs["random"]
         assert gen.load_behaviour("hopper", behaviour["dir"])["task"] == "hopper"
 
+    def test_medium_is_the_first_to_reach_the_band(self, behaviour, runs, tmp_path):
+        sel = behaviour["manifest"]["selection"]
+        target, band = sel["target"], sel["medium_tolerance"] * abs(sel["target"])
+        medium = behaviour["manifest"]["medium"]
+        if sel["medium_rule"] == "earliest snapshot in the band":
+            confirmed = [c["env_step"] for c in sel["medium_candidates"] if abs(c["mean"] - target) <= band]
+            assert medium["env_step"] == min(confirmed)
+        else:
+            assert sel["medium_rule"].startswith("none in the band")
+        explicit = gen.select_policies("hopper", runs["root"] / "straight", tmp_path, candidates=1, episodes=1,
+                                       reference_episodes=1, medium_step=250, progress=False)
+        assert explicit["medium"]["env_step"] == 250 and explicit["medium_replay"]["env_step"] == 250
+        with pytest.raises(DataError, match="no snapshot at env step 123"):
+            gen.select_policies("hopper", runs["root"] / "straight", tmp_path, candidates=1, episodes=1,
+                                reference_episodes=1, medium_step=123, progress=False)
+
     def test_medium_replay_is_the_buffer_up_to_the_medium_step(self, runs, behaviour):
         m = behaviour["manifest"]["medium_replay"]
         with np.load(behaviour["dir"] / "hopper" / m["file"]) as z:

@@ -8,7 +8,7 @@ the same on Gymnasium's v5 tasks with the project's own SAC (``Config(algo="sac"
    random actions; a policy snapshot and its evaluation every ``eval_every`` steps; a checkpoint
    every ``checkpoint_every`` steps from which a killed run resumes.
 2. ``select_policies``: picks the *expert* (best many-episode return) and the *medium* policy (the
-   return closest to a third of the expert's), cuts the *medium-replay* buffer at the medium
+   first snapshot whose return is about a third of the expert's), cuts the *medium-replay* buffer at the medium
    snapshot's step, measures our random and expert reference returns, and writes the small
    committed artefacts under ``data/behaviour/<task>/``.
 3. ``make_dataset``: the five kinds -- random (uniform actions), medium and expert (actions sampled
@@ -470,7 +470,7 @@ def train_behaviour(
     t0 = time.perf_counter()
     update_time, session_updates = 0.0, 0
     bar = tqdm(total=env_steps, initial=min(env_step, env_steps), unit="step", disable=not progress,
-               dynamic_ncols=True, smoothing=0.05, desc=f"sac {info.env} s{seed}")
+               dynamic_ncols=True, smoothing=0.05, mininterval=2.0, desc=f"sac {info.env} s{seed}")
     last_eval = (math.nan, math.nan)
     last_return = episodes[-1][4] if episodes else math.nan
     try:
@@ -618,6 +618,8 @@ def select_policies(
     episodes: int = 50,
     reference_episodes: int = 100,
     medium_fraction: float = 1.0 / 3.0,
+    medium_tolerance: float = 0.25,
+    medium_step: int | None = None,
     threads: int = 1,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -626,9 +628,14 @@ def select_policies(
     * expert: the ``candidates`` snapshots with the best ``progress.csv`` sampled return are
       re-evaluated on ``episodes`` sampled episodes (seeds from ``SELECT_SEED``); the best mean
       wins (Hopper's return oscillates between snapshots: one 10-episode evaluation is not enough).
-    * medium: among the snapshots taken no later than the expert's, the ``candidates`` whose
-      sampled return is closest to ``medium_fraction`` of the expert's re-evaluated return (D4RL:
-      "trained to about 1/3 of the expert") are re-evaluated likewise; the closest wins.
+    * medium: the policy when it first *reached* the medium level (D4RL: "trained to about 1/3 of
+      the expert"; its medium-replay is the buffer "up to the point where the policy reached the
+      medium level"). Target ``medium_fraction`` of the expert's re-evaluated return, band
+      ``+- medium_tolerance * target``. The earliest ``candidates`` snapshots (no later than the
+      expert's) whose progress.csv sampled return lies in the band are re-evaluated likewise, and
+      the earliest whose re-evaluated return lies in the band wins. If none does, the
+      ``candidates`` snapshots closest to the target are re-evaluated and the closest wins (the
+      json records which rule chose). ``medium_step`` picks the snapshot explicitly instead.
     * medium-replay: the complete training episodes that ended by the medium snapshot's env step,
       taken from the run's final checkpoint, stored as their actions and reset seeds; they are
       re-simulated here and the recorded rewards and observations checked bit for bit.
@@ -649,6 +656,8 @@ def select_policies(
       candidates, episodes: the re-evaluation of candidate snapshots.
       reference_episodes: episodes of each reference measurement.
       medium_fraction: the medium policy's target return as a fraction of the expert's.
+      medium_tolerance: half-width of the medium band, as a fraction of the target.
+      medium_step: use the snapshot of this env step as the medium policy (re-evaluated, no search).
 
     Returns:
       The ``behaviour.json`` contents.
@@ -686,10 +695,25 @@ def select_policies(
     expert = max(expert_cands, key=lambda c: (c["mean"], -c["env_step"]))
     target = medium_fraction * expert["mean"]
     say(f"{info.env}: medium candidates (target {target:.1f})")
-    early = [r for r in rows if int(r["env_step"]) <= expert["env_step"]]
-    by_distance = sorted(early, key=lambda r: (abs(float(r["return_sampled"]) - target), int(r["env_step"])))
-    medium_cands = reevaluate(by_distance[:candidates])
-    medium = min(medium_cands, key=lambda c: (abs(c["mean"] - target), c["env_step"]))
+    band = medium_tolerance * abs(target)
+    early = sorted((r for r in rows if int(r["env_step"]) <= expert["env_step"]), key=lambda r: int(r["env_step"]))
+    if medium_step is not None:
+        chosen = [r for r in rows if int(r["env_step"]) == int(medium_step)]
+        if not chosen:
+            raise DataError(f"medium_step: no snapshot at env step {medium_step} in {run_dir / PROGRESS_FILE}")
+        medium_cands = reevaluate(chosen)
+        medium, medium_rule = medium_cands[0], f"medium_step={int(medium_step)} given"
+    else:
+        in_band = [r for r in early if abs(float(r["return_sampled"]) - target) <= band]
+        medium_cands = reevaluate(in_band[:candidates])
+        confirmed = [c for c in medium_cands if abs(c["mean"] - target) <= band]
+        if confirmed:
+            medium, medium_rule = confirmed[0], "earliest snapshot in the band"
+        else:
+            by_distance = sorted(early, key=lambda r: (abs(float(r["return_sampled"]) - target), int(r["env_step"])))
+            medium_cands += reevaluate(by_distance[:candidates])
+            medium = min(medium_cands, key=lambda c: (abs(c["mean"] - target), c["env_step"]))
+            medium_rule = "none in the band: the closest to the target"
 
     # medium-replay: the complete episodes that ended by the medium step, from the final buffer
     cut = medium["env_step"]
@@ -739,6 +763,7 @@ def select_policies(
                 "config": run["config"], "evaluations": len(rows)},
         "selection": {"candidates": candidates, "episodes": episodes, "seed": SELECT_SEED,
                       "medium_fraction": medium_fraction, "target": target,
+                      "medium_tolerance": medium_tolerance, "medium_rule": medium_rule,
                       "expert_candidates": expert_cands, "medium_candidates": medium_cands},
         "expert": {"file": files["expert"], "sha256": sha256_file(out_dir / files["expert"]),
                    "env_step": expert["env_step"], "selection_return": expert["mean"],
@@ -845,6 +870,9 @@ def collect(task: str, kind: str, size: int, seed: int = 0, actor: TanhGaussianA
             "qpos": np.zeros((n_envs, T, nq), np.float32), "qvel": np.zeros((n_envs, T, nv), np.float32)}
     if actor is not None:
         lane["action_log_probs"] = np.zeros((n_envs, T), np.float32)
+    l_obs, l_next, l_act, l_rew = (lane[k] for k in ("observations", "next_observations", "actions", "rewards"))
+    l_term, l_tout, l_qpos, l_qvel = (lane[k] for k in ("terminals", "timeouts", "qpos", "qvel"))
+    l_logp = lane.get("action_log_probs")
     obs = np.zeros((n_envs, O), np.float64)
     ep_of = np.full(n_envs, -1)
     rngs: list[np.random.Generator | None] = [None] * n_envs
@@ -880,17 +908,20 @@ def collect(task: str, kind: str, size: int, seed: int = 0, actor: TanhGaussianA
                 actions = np.zeros((n_envs, A), np.float32)
                 for i in active:
                     actions[i] = rngs[i].uniform(-1.0, 1.0, A).astype(np.float32)
-            for i in active:
-                t = envs.t[i]
+            for i in active.tolist():
+                t = int(envs.t[i])
                 data = envs.raw[i].data
-                lane["observations"][i, t] = obs[i]
-                lane["qpos"][i, t], lane["qvel"][i, t] = data.qpos, data.qvel
-                lane["actions"][i, t] = actions[i]
+                l_obs[i, t] = obs[i]
+                l_qpos[i, t] = data.qpos
+                l_qvel[i, t] = data.qvel
+                l_act[i, t] = actions[i]
                 if actor is not None:
-                    lane["action_log_probs"][i, t] = logp[i]
-                next_obs, reward, terminated, truncated = envs.step(i, lane["actions"][i, t])
-                lane["rewards"][i, t], lane["next_observations"][i, t] = reward, next_obs
-                lane["terminals"][i, t], lane["timeouts"][i, t] = terminated, truncated
+                    l_logp[i, t] = logp[i]
+                next_obs, reward, terminated, truncated = envs.step(i, l_act[i, t])
+                l_rew[i, t] = reward
+                l_next[i, t] = next_obs
+                l_term[i, t] = terminated
+                l_tout[i, t] = truncated
                 obs[i] = next_obs
                 steps_taken += 1
                 if terminated or truncated:
