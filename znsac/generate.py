@@ -57,7 +57,7 @@ import numpy as np
 import torch
 
 from znsac.errors import ConfigError, DataError, RunError
-from znsac.evaluate import LockstepEnvs, actor_act_fn, evaluate_policy, resolve_env_id
+from znsac.evaluate import LockstepEnvs, actor_act_fn, evaluate_policy
 from znsac.networks import TanhGaussianActor, make_generators, tanh_gaussian_log_prob
 
 #: Bumped whenever a change makes the same inputs give different arrays.
