@@ -348,7 +348,12 @@ class Agent:
         return d
 
     def load_state_dict(self, d: dict) -> None:
-        """Restore ``state_dict()``'s output (from an agent of the same algorithm and ``K``)."""
+        """Restore ``state_dict()``'s output (from an agent of the same algorithm and ``K``).
+
+        The input is deep-copied first: torch's optimiser ``load_state_dict`` keeps references
+        to the given state tensors, so loading a live agent's state would otherwise share its
+        Adam moments with it."""
+        d = copy.deepcopy(d)
         if d.get("algo") != self.config.algo or d.get("k") != self.k:
             raise ConfigError(f"checkpoint: made by a {d.get('algo')} agent with K={d.get('k')}, "
                               f"cannot load into a {self.config.algo} agent with K={self.k}")
@@ -614,3 +619,64 @@ def make_agent(config: Config, obs_dim: int, act_dim: int, seeds: Sequence[int],
     rho_t = torch.tensor(rho_values, dtype=torch.float32, device=device)
     cls = SACBCAgent if config.is_stochastic else TD3BCAgent
     return cls(config, obs_dim, act_dim, seeds, device, rho_t, max_action)
+
+
+# --------------------------------------------------------------------------- one agent's share of a stack
+
+#: Top-level state entries whose tensors hold two stacked members (the twin Q heads) per agent.
+_TWO_MEMBER_PREFIX = "critic"
+_AGENT_COUNT_KEYS = ("k",)
+
+
+def _members(path: tuple) -> int:
+    return 2 if str(path[0]).startswith(_TWO_MEMBER_PREFIX) else 1
+
+
+def split_state(state: dict, index: int, k: int) -> dict:
+    """Agent ``index``'s share of a ``K``-stack's ``state_dict()``: a ``K = 1`` state.
+
+    Every tensor with a leading stack dimension is sliced (``K`` members, or ``2K`` for the twin
+    critics' entries, whose names start with ``critic``); 0-d tensors (Adam's step counts) and
+    plain values are kept; ``generators`` keeps agent ``index``'s. ``merge_states`` is the inverse,
+    so a run of a stack can resume alone or in another stack.
+    """
+
+    def walk(x, path):
+        if isinstance(x, dict):
+            return {key: walk(v, path + (key,)) for key, v in x.items()}
+        if path == ("generators",):
+            return [x[index]]
+        if isinstance(x, (list, tuple)):
+            return type(x)(walk(v, path + (i,)) for i, v in enumerate(x))
+        if path in (("k",),):
+            return 1
+        if isinstance(x, torch.Tensor) and x.ndim > 0 and path[0] != "config":
+            m = _members(path)
+            if x.shape[0] != m * k:
+                raise ValueError(f"state entry {'/'.join(map(str, path))} has {x.shape[0]} members, expected {m * k}")
+            return x[index * m:(index + 1) * m].clone()
+        return x
+
+    return walk(state, ())
+
+
+def merge_states(states: Sequence[dict]) -> dict:
+    """The ``state_dict()`` of a stack from its agents' ``K = 1`` states (inverse of ``split_state``)."""
+    if len(states) == 1:
+        return states[0]
+
+    def walk(xs, path):
+        x0 = xs[0]
+        if isinstance(x0, dict):
+            return {key: walk([x[key] for x in xs], path + (key,)) for key in x0}
+        if path == ("generators",):
+            return [g for x in xs for g in x]
+        if isinstance(x0, (list, tuple)):
+            return type(x0)(walk([x[i] for x in xs], path + (i,)) for i in range(len(x0)))
+        if path == ("k",):
+            return sum(xs)
+        if isinstance(x0, torch.Tensor) and x0.ndim > 0 and path[0] != "config":
+            return torch.cat(xs)
+        return x0
+
+    return walk(list(states), ())
