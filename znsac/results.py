@@ -86,7 +86,9 @@ def _json_default(x):
 
 
 def rows_to_csv(rows: list[dict[str, Any]], columns: list[str] | None = None) -> str:
-    """CSV text of ``rows`` (floats written with full precision, NaN as empty)."""
+    """CSV text of ``rows`` (floats written with full precision, NaN as empty); "" for no rows."""
+    if not rows:
+        return ""
     if columns is None:
         columns = []
         for row in rows:
@@ -205,9 +207,10 @@ def load_runs(roots, *, finished_only: bool = False) -> pd.DataFrame:
         rec = read_run(path)
         if finished_only and rec.done is None:
             continue
-        if rec.evals.empty:
-            continue
-        ev = rec.evals[["step", "score", "return_mean", "wall_s"]].copy()
+        if rec.evals.empty:  # e.g. diverged before its first evaluation: kept, with no score
+            ev = pd.DataFrame({"step": [np.nan], "score": [np.nan], "return_mean": [np.nan], "wall_s": [np.nan]})
+        else:
+            ev = rec.evals[["step", "score", "return_mean", "wall_s"]].copy()
         c = rec.config
         ev.insert(0, "run", str(path))
         for key in ("algo", "dataset", "seed", "rho", "q_normalization", "steps", "final_evals"):
@@ -227,6 +230,9 @@ def load_runs(roots, *, finished_only: bool = False) -> pd.DataFrame:
 def run_score(evals: pd.DataFrame, final_evals: int = 10) -> float:
     """Mean ``score`` over a run's final ``final_evals`` evaluations (all of them if fewer)."""
     if evals is None or len(evals) == 0:
+        return float("nan")
+    evals = evals.dropna(subset=["step"])
+    if len(evals) == 0:
         return float("nan")
     return float(evals.sort_values("step")["score"].tail(final_evals).mean())
 
@@ -256,10 +262,13 @@ def table1(evals: pd.DataFrame, final_evals: int | None = None, group: tuple[str
       final_evals: override the runs' own ``final_evals``.
       group: the columns that make a cell.
     Returns:
-      One row per cell: the group columns, n_seeds, steps, mean, std, ci_low, ci_high, diverged.
+      One row per cell: the group columns, n_seeds (runs in the cell), n_scored (runs with at
+      least one evaluation: a run that diverged before its first has no score and is counted in
+      n_seeds and diverged, not in the statistics), steps, mean, std, ci_low, ci_high, diverged.
     """
     if evals.empty:
-        return pd.DataFrame(columns=[*group, "n_seeds", "steps", "mean", "std", "ci_low", "ci_high", "diverged"])
+        return pd.DataFrame(columns=[*group, "n_seeds", "n_scored", "steps", "mean", "std", "ci_low", "ci_high",
+                                     "diverged"])
     per_run = []
     for run, ev in evals.groupby("run", sort=True):
         n = final_evals if final_evals is not None else int(ev["final_evals"].iloc[0])
@@ -270,10 +279,12 @@ def table1(evals: pd.DataFrame, final_evals: int | None = None, group: tuple[str
     runs = pd.DataFrame(per_run)
     out = []
     for key, cell in runs.groupby(list(group), sort=True):
-        scores = cell["score"].to_numpy()
+        all_scores = cell["score"].to_numpy()
+        scores = all_scores[np.isfinite(all_scores)]
         lo, hi = bootstrap_ci(scores, confidence)
         row = dict(zip(group, key if isinstance(key, tuple) else (key,)))
-        row.update(n_seeds=len(scores), steps=int(cell["steps"].max()), mean=float(scores.mean()),
+        row.update(n_seeds=len(all_scores), n_scored=len(scores), steps=int(cell["steps"].max()),
+                   mean=float(scores.mean()) if len(scores) else float("nan"),
                    std=float(scores.std(ddof=1)) if len(scores) > 1 else float("nan"),
                    ci_low=lo, ci_high=hi, diverged=int(cell["diverged"].sum()))
         out.append(row)
