@@ -102,17 +102,27 @@ def _cmd_data_make(ns) -> int:
     from znsac import generate
 
     if ns.name == "all":
-        generate.make_all(size=ns.size)
+        done = generate.make_all(size=ns.size)
+        for key, names in done.items():
+            print(f"{key}: {', '.join(names) if names else '-'}")
     else:
-        generate.make_dataset(ns.name, size=ns.size)
+        print(generate.make_dataset(ns.name, size=ns.size))
     return 0
 
 
 def _cmd_data_verify(ns) -> int:
     from znsac import generate
 
-    ok = generate.verify(ns.name)
-    return 0 if ok else 1
+    if ns.name == "all":
+        from znsac.data import KINDS, TASKS
+
+        names = [f"{env}-{kind}" for env in TASKS for kind in KINDS]
+    else:
+        names = [ns.name]
+    for name in names:
+        res = generate.verify(name)
+        print(f"{res['name']}: hash {res['array_hash'][:12]} matches the manifest")
+    return 0
 
 
 def _cmd_data_behaviour(ns) -> int:
@@ -127,6 +137,48 @@ def _cmd_data_select(ns) -> int:
 
     generate.select_policies(ns.task, ns.run)
     return 0
+
+
+def _parse_overrides(items) -> dict:
+    """``--set field=value`` pairs as Config values (parsed as ``znsac train`` parses its flags)."""
+    out = {}
+    for item in items or ():
+        name, sep, text = item.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep:
+            raise ConfigError(f"--set: expected FIELD=VALUE, got {item!r}")
+        out[name] = parse_field_value(name, text)
+    return out
+
+
+def _cmd_sweep(ns) -> int:
+    from znsac import sweep
+
+    if ns.list:
+        print(sweep.format_grids(ns.results))
+        return 0
+    if ns.target is None:
+        raise ConfigError(f"sweep: name a grid ({', '.join(sweep.GRIDS)}), status, or --list")
+    if ns.target == "status":
+        print(sweep.format_status(sweep.sweep_status(ns.results)))
+        return 0
+    runs = sweep.expand(ns.target, ns.budget, ns.results, datasets=ns.datasets, algos=ns.algos, seeds=ns.seeds,
+                        data_dir=ns.data_dir, overrides=_parse_overrides(ns.set))
+    if ns.dry_run:
+        rates = sweep.measured_rates(ns.results)
+        secs = sum(sweep.core_s_per_step(r.config, rates)[0] * r.config.steps for r in runs)
+        for r in runs:
+            print(r.out)
+        print(f"{len(runs)} runs, about {secs / 3600:,.1f} CPU-hours")
+        return 0
+    report = sweep.run_sweep(runs, backend=ns.backend, workers=ns.workers, address=ns.address,
+                             group_size=ns.group_size, grid=ns.target, budget=ns.budget)
+    print(f"znsac sweep: {ns.target} --budget {ns.budget}: {len(report.skipped) + len(report.done)} done, "
+          f"{len(report.diverged)} diverged, {len(report.failed)} failed, {len(report.busy)} held elsewhere, "
+          f"of {report.total} runs ({report.wall_s:.1f} s)")
+    for name, error in report.failed.items():
+        print(f"  failed: {name}: {error}")
+    return 0 if report.ok else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -154,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--size", type=int, default=1_000_000, help="samples per dataset (default 1M)")
     q.set_defaults(func=_cmd_data_make)
     q = dsub.add_parser("verify", help="regenerate a dataset and compare its hash with the manifest")
-    q.add_argument("name")
+    q.add_argument("name", help="e.g. hopper-medium, or all")
     q.set_defaults(func=_cmd_data_verify)
     q = dsub.add_parser("behaviour", help="train a behaviour policy with online SAC (resumable)")
     q.add_argument("task", help="hopper, halfcheetah, walker2d or ant")
@@ -166,6 +218,29 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("task")
     q.add_argument("--run", required=True, help="the behaviour run directory")
     q.set_defaults(func=_cmd_data_select)
+
+    p = sub.add_parser("sweep", help="the Table 1 and ablation grids as resumable sweeps (local cores or Ray)",
+                       description="Train a named grid of runs, resumably: finished runs are skipped, killed ones "
+                                   "resume from their checkpoints. `znsac sweep status` shows where sweeps stand.")
+    p.add_argument("target", nargs="?", help="a grid (table1, ablation, rho_sweep) or status")
+    p.add_argument("--list", action="store_true", help="list the grids, their budgets and the compute they take")
+    p.add_argument("--budget", default="reduced", choices=["smoke", "reduced", "full"],
+                   help="steps, seeds and evaluation cadence (full: the paper's protocol; default reduced)")
+    p.add_argument("--results", default="runs/sweeps",
+                   help="results root, a path every worker sees (runs go to RESULTS/GRID/BUDGET/RUN)")
+    p.add_argument("--backend", default="local", choices=["local", "ray"])
+    p.add_argument("--address", help="Ray cluster address (auto, ray://host:10001); none: a local Ray instance")
+    p.add_argument("--workers", type=int, help="processes at a time (local) or CPUs of a local Ray instance "
+                                               "(default: all cores)")
+    p.add_argument("--group-size", type=int, default=8, help="most runs stacked in one process (default 8)")
+    p.add_argument("--datasets", help="comma-separated names or patterns (hopper-*, hopper-medium-v2)")
+    p.add_argument("--algos", help="comma-separated subset of the grid's algorithms")
+    p.add_argument("--seeds", help="seeds, e.g. 0,1 or 0-4 (default: the budget's)")
+    p.add_argument("--data-dir", help="read each dataset from its standard file name in this directory")
+    p.add_argument("--set", action="append", metavar="FIELD=VALUE",
+                   help="another run config field for every run (repeatable), e.g. --set device=cuda")
+    p.add_argument("--dry-run", action="store_true", help="print the run directories and the compute, train nothing")
+    p.set_defaults(func=_cmd_sweep)
     return parser
 
 
