@@ -1,0 +1,695 @@
+"""What the notebooks and the book share: where the runs come from, the paper's Table 1, plots.
+
+Every notebook asks for the runs it needs with :func:`get_runs` and one of three answers comes back:
+
+- ``study``: finished run records under ``results_dir`` (default ``data/results``, the committed
+  study), read as they are; nothing is trained. This is what the book shows once they exist.
+- ``smoke``: when ``results_dir`` holds none of the runs asked for, the same runs at a tiny scale
+  (:data:`SMOKE_PRESETS`) on a small dataset of uniform-random Hopper-v5 actions that the build
+  makes itself, under ``_build/smoke/<preset>/``. Every page that shows them says so in a banner:
+  "smoke run, not study results".
+- ``trained``: when a notebook is given an explicit ``steps`` budget (papermill ``-p steps 2000``),
+  runs of exactly that protocol are looked up in ``results_dir`` and ``runs_dir`` and the missing
+  ones are trained into ``runs_dir`` (default ``runs/notebooks``, ignored by git).
+
+``train_many`` skips finished runs, so asking twice for the same runs trains them once.
+
+Relative paths are relative to the repository root, whatever the notebook's working directory
+(papermill runs a kernel in the caller's directory, Jupyter Book in the notebook's).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import html
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+import pandas as pd
+
+from znsac import results
+from znsac.config import Config
+from znsac.errors import ConfigError, DataError, RunError
+
+#: The repository root; relative paths given to this module are taken from here.
+REPO = Path(__file__).resolve().parents[1]
+#: Where the committed study's run records live.
+DEFAULT_RESULTS = "data/results"
+#: Where notebooks given an explicit ``steps`` write the runs they train.
+DEFAULT_RUNS = "runs/notebooks"
+#: The paper's Table 1, transcribed once from the paper's text (source named in the file).
+PAPER_TABLE1_CSV = REPO / "data" / "paper_table1.csv"
+
+ALGOS = ("td3_bc", "sac_bc", "znsac_bc")
+ALGO_LABELS = {"td3_bc": "TD3-BC", "sac_bc": "SAC-BC", "znsac_bc": "ZNSAC-BC", "sac": "SAC"}
+#: The normalization each algorithm is defined with (config's "auto" value).
+ALGO_NORMALIZATION = {"td3_bc": "mean_abs", "sac_bc": "mean_abs", "znsac_bc": "zscore"}
+NORM_LABELS = {"mean_abs": "fixed λ = ρ/mean|Q| (eqs 2, 7)", "zscore": "z-score (eq 8)", "none": "λ = ρ"}
+NORM_SHORT = {"mean_abs": "mean-abs λ", "zscore": "z-score", "none": "λ = ρ"}
+#: Table 1's order of rows (environments) and columns (datasets).
+TABLE1_ENVS = ("ant", "halfcheetah", "hopper", "walker2d")
+TABLE1_KINDS = ("expert", "medium-expert", "medium-replay", "medium", "random")
+ENV_LABELS = {"ant": "Ant", "halfcheetah": "HalfCheetah", "hopper": "Hopper", "walker2d": "Walker2d"}
+KIND_LABELS = {"expert": "Expert", "medium-expert": "Medium Expert", "medium-replay": "Medium Replay",
+               "medium": "Medium", "random": "Random"}
+#: One colour per algorithm, fixed across every figure of the book.
+ALGO_COLORS = {"td3_bc": "#1f77b4", "sac_bc": "#ff7f0e", "znsac_bc": "#2ca02c"}
+
+SMOKE_LABEL = "smoke run, not study results"
+#: The dataset of every smoke set (a small one, under _build/smoke/<preset>/datasets/).
+SMOKE_DATASET = "znsac-hopper-random-v5"
+
+
+# --------------------------------------------------------------------------- paths and names
+
+
+def repo_path(p: str | os.PathLike) -> Path:
+    """``p`` as an absolute path; a relative one is taken from the repository root."""
+    p = Path(p).expanduser()
+    return p if p.is_absolute() else REPO / p
+
+
+def canonical_dataset(name: str | os.PathLike) -> str:
+    """The canonical name of a dataset (``hopper-medium`` -> ``znsac-hopper-medium-v5``; a path ->
+    the name its file name parses to; else the text itself)."""
+    from znsac.data import parse_dataset_name
+
+    try:
+        return parse_dataset_name(name).name
+    except DataError:
+        return str(name)
+
+
+def dataset_parts(name: str | os.PathLike) -> dict:
+    """``{"env", "kind", "source"}`` of a dataset name or path (``None`` where it does not parse)."""
+    from znsac.data import parse_dataset_name
+
+    try:
+        p = parse_dataset_name(name)
+        return {"env": p.env, "kind": p.kind, "source": p.source}
+    except DataError:
+        return {"env": None, "kind": None, "source": None}
+
+
+def canonical_algo(algo: str, q_normalization: str | None = None) -> str:
+    """SAC-BC with the z-score is ZNSAC-BC and ZNSAC-BC with the mean-abs lambda is SAC-BC (their
+    configs differ in nothing else), so each such run has one name and one directory."""
+    if algo in ("sac_bc", "znsac_bc") and q_normalization in ("mean_abs", "zscore"):
+        return "znsac_bc" if q_normalization == "zscore" else "sac_bc"
+    return algo
+
+
+def variant_label(algo: str, q_normalization: str) -> str:
+    """``TD3-BC``, ``TD3-BC + z-score``, ``SAC-BC``, ``ZNSAC-BC``, ``SAC-BC + λ = ρ``, ..."""
+    algo = canonical_algo(algo, q_normalization)
+    label = ALGO_LABELS.get(algo, algo)
+    if ALGO_NORMALIZATION.get(algo) == q_normalization:
+        return label
+    return f"{label} + {NORM_SHORT.get(q_normalization, q_normalization)}"
+
+
+def as_seeds(seeds: int | Sequence[int]) -> list[int]:
+    """A seed count ``n`` means seeds ``0 .. n-1``; a sequence is taken as is."""
+    if isinstance(seeds, (int, np.integer)):
+        return list(range(int(seeds)))
+    return [int(s) for s in seeds]
+
+
+def as_list(x) -> list:
+    return [x] if isinstance(x, (str, int, float)) else list(x)
+
+
+# --------------------------------------------------------------------------- the paper's Table 1
+
+
+def paper_table1() -> pd.DataFrame:
+    """The paper's Table 1: columns algo, env, kind, score (TD3-BC and SAC-BC; the paper prints no
+    ZNSAC-BC row). Read from ``data/paper_table1.csv``."""
+    df = pd.read_csv(PAPER_TABLE1_CSV, comment="#")
+    expected = {(a, e, k) for a in ("td3_bc", "sac_bc") for e in TABLE1_ENVS for k in TABLE1_KINDS}
+    got = set(zip(df["algo"], df["env"], df["kind"]))
+    if got != expected or len(df) != len(expected):
+        raise DataError(f"{PAPER_TABLE1_CSV}: expected one row per algo x env x kind of Table 1")
+    return df
+
+
+# --------------------------------------------------------------------------- smoke set
+
+
+@dataclass(frozen=True)
+class SmokePreset:
+    """The scale of a smoke set: a dataset of ``dataset_size`` uniform-random Hopper-v5 samples
+    and runs of ``steps`` gradient steps, evaluated every ``eval_every`` steps."""
+
+    name: str
+    dataset_size: int
+    steps: int
+    eval_every: int
+    eval_episodes: int
+    seeds: tuple[int, ...]
+    final_evals: int
+    log_every: int
+    diagnostics_every: int
+    batch_size: int = 256
+
+
+#: The smoke sets: ``book`` for ``make book`` when no study records exist, ``tiny`` for the tests.
+SMOKE_PRESETS: dict[str, SmokePreset] = {
+    # What `make book` makes when data/results holds no study runs (a few minutes on 2 cores).
+    "book": SmokePreset("book", dataset_size=20_000, steps=1_000, eval_every=250, eval_episodes=3,
+                        seeds=(0, 1), final_evals=2, log_every=50, diagnostics_every=100),
+    # What the notebook tests run (seconds per notebook).
+    "tiny": SmokePreset("tiny", dataset_size=5_000, steps=200, eval_every=100, eval_episodes=2,
+                        seeds=(0, 1), final_evals=1, log_every=20, diagnostics_every=50, batch_size=64),
+}
+
+
+def smoke_preset(name: str | None = None) -> SmokePreset:
+    """The preset ``name``; None means ``$ZNSAC_SMOKE_PRESET`` or ``book``."""
+    name = name or os.environ.get("ZNSAC_SMOKE_PRESET") or "book"
+    if name not in SMOKE_PRESETS:
+        raise ConfigError(f"smoke_preset: unknown preset {name!r}; choose one of {', '.join(SMOKE_PRESETS)}")
+    return SMOKE_PRESETS[name]
+
+
+def smoke_dir(preset: SmokePreset) -> Path:
+    return REPO / "_build" / "smoke" / preset.name
+
+
+def smoke_dataset(preset: SmokePreset) -> Path:
+    """A small ``znsac-hopper-random-v5`` of at most ``dataset_size`` samples, made once per preset
+    under ``_build/smoke/<preset>/datasets/`` by ``znsac.generate.make_dataset`` (our recipe for
+    the random kind: uniform random actions, whole episodes, seed 0), outside the manifest: the
+    first episodes of the study's hopper-random, and no behaviour policy needed."""
+    from znsac import generate
+    from znsac.data import parse_dataset_name
+
+    out = smoke_dir(preset) / "datasets"
+    path = out / parse_dataset_name(SMOKE_DATASET).filename
+    if not path.exists():
+        generate.make_dataset(SMOKE_DATASET, out_dir=out, size=preset.dataset_size, seed=0, progress=False,
+                              manifest=None)
+    return path
+
+
+# --------------------------------------------------------------------------- configs and runs
+
+
+#: The Config fields that make a run's protocol (what the smoke presets set).
+PROTOCOL_FIELDS = ("steps", "eval_every", "eval_episodes", "final_evals", "log_every", "diagnostics_every",
+                   "batch_size", "checkpoint_every")
+
+
+def make_config(algo: str, q_normalization: str, dataset: str | os.PathLike, rho: float, seed: int,
+                **protocol) -> Config:
+    """The Config of one run of a variant (``algo`` with ``q_normalization``)."""
+    return Config(algo=canonical_algo(algo, q_normalization), q_normalization=q_normalization,
+                  dataset=str(dataset), rho=float(rho), seed=int(seed), **protocol)
+
+
+def config_key(config: Config | dict) -> str:
+    """A short hash of everything in a config that changes a run's numbers."""
+    from znsac.train import RUNTIME_FIELDS
+
+    d = config.to_dict() if isinstance(config, Config) else dict(config)
+    d = {k: v for k, v in d.items() if k not in RUNTIME_FIELDS}
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:8]
+
+
+def run_dir_name(config: Config) -> str:
+    """``<algo>__<dataset>__<normalization>__rho<rho>__seed<seed>__<hash>``: readable, and unique
+    per protocol (two budgets never share a directory)."""
+    ds = Path(config.dataset).stem if config.dataset.endswith(".hdf5") else config.dataset
+    return (f"{config.algo}__{ds.replace('/', '_')}__{config.q_normalization}__rho{config.rho:g}"
+            f"__seed{config.seed}__{config_key(config)}")
+
+
+def _finished(roots: Iterable[Path]) -> list[results.RunRecord]:
+    recs = []
+    for root in roots:
+        if not Path(root).exists():
+            continue
+        for path in results.find_runs(root):
+            rec = results.read_run(path)
+            if rec.done is not None:
+                recs.append(rec)
+    return recs
+
+
+def ensure_runs(configs: Sequence[Config], out_root: str | os.PathLike,
+                look_in: Iterable[str | os.PathLike] = (), *, quiet: bool = False) -> list[results.RunRecord]:
+    """The finished record of every config: one found under ``look_in`` with the same config, or
+    the one in ``out_root/run_dir_name(config)``, trained there if missing (resumed if unfinished).
+
+    Configs that differ only in seed and rho train together (``train_many``, stacked networks).
+    """
+    from znsac.train import same_run
+
+    out_root = repo_path(out_root)
+    out_root.mkdir(parents=True, exist_ok=True)
+    with _locked(out_root / ".lock"):  # two builds sharing a checkout never train one run twice at once
+        return _ensure_runs(configs, out_root, look_in, quiet, same_run)
+
+
+@contextlib.contextmanager
+def _locked(path: Path):
+    with open(path, "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _ensure_runs(configs, out_root: Path, look_in, quiet: bool, same_run) -> list[results.RunRecord]:
+    from znsac.train import train_many
+
+    known = _finished([repo_path(p) for p in look_in])
+    records: list[results.RunRecord | None] = []
+    todo: dict[str, list[tuple[int, Config, Path]]] = {}
+    for i, c in enumerate(configs):
+        match = next((r for r in known if same_run(r.config, c.to_dict())), None)
+        records.append(match)
+        if match is None:
+            d = {k: v for k, v in c.to_dict().items() if k not in ("seed", "rho")}
+            todo.setdefault(json.dumps(d, sort_keys=True, default=str), []).append((i, c, out_root / run_dir_name(c)))
+    for group in todo.values():
+        missing = [g for g in group if not (g[2] / results.DONE_FILE).exists()]
+        if missing and not quiet:
+            c = missing[0][1]
+            print(f"training {len(missing)} run(s) of {variant_label(c.algo, c.q_normalization)} on "
+                  f"{canonical_dataset(c.dataset)}, {c.steps:,} steps, rho "
+                  f"{sorted({g[1].rho for g in missing})}, seeds {sorted({g[1].seed for g in missing})} ...",
+                  flush=True)
+        t0 = time.perf_counter()
+        recs = train_many([g[1] for g in group], [g[2] for g in group], progress=False)
+        if missing and not quiet:
+            print(f"  done in {time.perf_counter() - t0:.0f} s", flush=True)
+        for (i, _, _), rec in zip(group, recs):
+            records[i] = rec
+    return records  # type: ignore[return-value]
+
+
+def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str, str]],
+                    datasets: Sequence[str] | None = None, rhos: Sequence[float] | None = None
+                    ) -> list[results.RunRecord]:
+    """The finished runs under ``results_dir`` of the given ``(algo, q_normalization)`` variants,
+    on ``datasets`` (canonical names compared; None: any) at ``rhos`` (None: any). Where one
+    variant, dataset and rho has runs of several budgets, only the largest budget is kept."""
+    want = {(canonical_algo(a, n), n) for a, n in variants}
+    ds = None if datasets is None else {canonical_dataset(d) for d in datasets}
+    recs = []
+    for rec in _finished([repo_path(results_dir)]):
+        c = rec.config
+        if (canonical_algo(c["algo"], c["q_normalization"]), c["q_normalization"]) not in want:
+            continue
+        if ds is not None and canonical_dataset(c["dataset"]) not in ds:
+            continue
+        if rhos is not None and not any(math.isclose(c["rho"], r) for r in rhos):
+            continue
+        recs.append(rec)
+    best: dict[tuple, int] = {}
+    for rec in recs:
+        c = rec.config
+        key = (c["algo"], c["q_normalization"], canonical_dataset(c["dataset"]), float(c["rho"]))
+        best[key] = max(best.get(key, 0), int(c["steps"]))
+    return [r for r in recs if int(r.config["steps"]) == best[(r.config["algo"], r.config["q_normalization"],
+                                                                 canonical_dataset(r.config["dataset"]),
+                                                                 float(r.config["rho"]))]]
+
+
+@dataclass
+class Runs:
+    """The runs a notebook shows, and where they came from (``study``, ``smoke`` or ``trained``)."""
+
+    source: str
+    records: list[results.RunRecord]
+    preset: SmokePreset | None = None
+    dataset: str | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def is_smoke(self) -> bool:
+        return self.source == "smoke"
+
+    @property
+    def paths(self) -> list[Path]:
+        return [r.path for r in self.records]
+
+    def evals(self) -> pd.DataFrame:
+        """Every evaluation, one row per (run, evaluation): ``results.load_runs``'s columns plus
+        variant, dataset_name (canonical), kind, data_source (d4rl/znsac)."""
+        df = results.load_runs(self.paths) if self.records else results.load_runs([])
+        return _annotate(df)
+
+    def metrics(self) -> pd.DataFrame:
+        """Every metrics.csv row of every run, with run, algo, q_normalization, variant, dataset_name,
+        env, seed, rho, steps (the run's budget); ``step`` is the training step of the row."""
+        frames = []
+        for rec in self.records:
+            m = rec.metrics.copy()
+            if m.empty:
+                continue
+            c = rec.config
+            m.insert(0, "run", str(rec.path))
+            for key in ("algo", "dataset", "seed", "rho", "q_normalization"):
+                m[key] = c[key]
+            m["budget"] = c["steps"]
+            m["env"] = rec.meta.get("env")
+            frames.append(m)
+        if not frames:
+            return pd.DataFrame(columns=["run", "step", "algo", "dataset", "seed", "rho", "q_normalization",
+                                         "budget", "env", "variant", "dataset_name"])
+        return _annotate(pd.concat(frames, ignore_index=True))
+
+    def describe(self) -> str:
+        """One line: how many runs, of what, from where."""
+        if not self.records:
+            return "no runs"
+        steps = sorted({int(r.config["steps"]) for r in self.records})
+        ds = sorted({canonical_dataset(r.config["dataset"]) for r in self.records})
+        where = {"study": "committed run records", "smoke": SMOKE_LABEL,
+                 "trained": "runs trained or found for the parameters given"}[self.source]
+        return (f"{len(self.records)} runs ({where}); datasets: {', '.join(ds)}; "
+                f"budgets: {', '.join(f'{s:,}' for s in steps)} steps")
+
+    def banner(self):
+        """An HTML note saying where the numbers below come from (a warning for a smoke set)."""
+        from IPython.display import HTML
+
+        return HTML(banner_html(self))
+
+
+def banner_html(runs: Runs) -> str:
+    if runs.is_smoke:
+        p = runs.preset
+        body = (f"<b>Smoke run, not study results.</b> No study runs for this page were found in the results "
+                f"directory, so the build made a small smoke set: {len(runs.records)} runs of "
+                f"{p.steps:,} gradient steps (the paper: 1,000,000), {len(p.seeds)} seed(s), "
+                f"{p.eval_episodes} evaluation episodes every {p.eval_every:,} steps, on a "
+                f"dataset of at most {p.dataset_size:,} samples of uniform-random Hopper-v5 actions made by the build "
+                f"(<code>{html.escape(str(smoke_dataset(p).relative_to(REPO)))}</code>). These numbers test the "
+                f"pipeline; they say nothing about the algorithms.")
+        kind, title = "warning", "Smoke run, not study results"
+    else:
+        body = html.escape(runs.describe()) + "."
+        if runs.source == "study":
+            body += (" Our datasets (<code>znsac-*-v5</code>) are made on Gymnasium MuJoCo v5 by this project; "
+                     "numbers on them are not D4RL numbers.")
+        kind, title = "note", ("Study results" if runs.source == "study" else "Runs for the parameters given")
+    for note in runs.notes:
+        body += f"<br>{html.escape(note)}"
+    return (f'<div class="admonition {kind}"><p class="admonition-title">{title}</p>'
+            f'<p>{body}</p></div>')
+
+
+def _annotate(df: pd.DataFrame) -> pd.DataFrame:
+    df = df.copy()
+    if df.empty:
+        for col in ("variant", "family", "normalization", "dataset_name", "kind", "data_source"):
+            df[col] = pd.Series(dtype=object)
+        return df
+    df["variant"] = [variant_label(a, n) for a, n in zip(df["algo"], df["q_normalization"])]
+    df["family"] = df["algo"].map(lambda a: "TD3-BC" if a == "td3_bc" else ("SAC-BC" if a in ("sac_bc", "znsac_bc")
+                                                                            else ALGO_LABELS.get(a, a)))
+    df["normalization"] = df["q_normalization"].map(lambda n: NORM_LABELS.get(n, n))
+    names = {d: canonical_dataset(d) for d in df["dataset"].unique()}
+    parts = {d: dataset_parts(d) for d in df["dataset"].unique()}
+    df["dataset_name"] = df["dataset"].map(names)
+    df["kind"] = df["dataset"].map(lambda d: parts[d]["kind"])
+    df["data_source"] = df["dataset"].map(lambda d: parts[d]["source"])
+    if "env" in df:
+        df["env"] = df["env"].fillna(df["dataset"].map(lambda d: parts[d]["env"]))
+    return df
+
+
+def get_runs(variants: Sequence[tuple[str, str]], *, dataset: str | None, rhos: Sequence[float],
+             seeds: int | Sequence[int] = 5, steps: int | None = None, eval_every: int = 5_000,
+             eval_episodes: int = 10, final_evals: int = 10, diagnostics_every: int = 5_000,
+             results_dir: str = DEFAULT_RESULTS, runs_dir: str = DEFAULT_RUNS, smoke: bool | str = "auto",
+             preset: str | None = None, any_rho: bool = False, threads: int = 1) -> Runs:
+    """The runs of ``variants`` (``(algo, q_normalization)`` pairs) on ``dataset`` at each rho.
+
+    - ``steps`` None and ``smoke`` not True: the finished runs under ``results_dir`` (any seeds,
+      the largest budget found); if there are none and ``smoke`` is ``"auto"``, a smoke set;
+      ``smoke=False`` raises instead.
+    - ``smoke`` True: the smoke set of preset ``preset`` (see ``SMOKE_PRESETS``).
+    - ``steps`` a number: runs with that protocol and ``seeds``, found under ``results_dir`` or
+      ``runs_dir``, the missing ones trained into ``runs_dir``.
+
+    ``dataset`` None means any dataset (Table 1, Figure 2); the smoke set then uses its own.
+    ``any_rho`` reads study runs at any rho (the smoke set still uses ``rhos``). ``threads``: torch
+    threads of the runs trained for a ``steps`` budget (0: torch's default); smoke runs use one.
+    """
+    variants = [(canonical_algo(a, n), n) for a, n in variants]
+    if smoke not in (True, False, "auto"):
+        raise ConfigError(f"smoke: must be True, False or 'auto', got {smoke!r}")
+    if steps is None and smoke is not True:
+        found = find_study_runs(results_dir, variants, None if dataset is None else [dataset],
+                                None if any_rho else rhos)
+        if found:
+            return Runs("study", found, dataset=dataset)
+        if smoke is False:
+            raise RunError(f"{repo_path(results_dir)}: no finished runs of {', '.join(map(str, variants))} on "
+                           f"{dataset or 'any dataset'}; train them, or pass smoke='auto'")
+    if steps is None or smoke is True:
+        p = smoke_preset(preset)
+        ds = smoke_dataset(p)
+        # One torch thread: on a shared 2-core machine two threads that wait for each other were
+        # measured ~10x slower than one (threads is a runtime field: it does not change a run's identity).
+        protocol = dict(steps=p.steps, eval_every=p.eval_every, eval_episodes=p.eval_episodes,
+                        final_evals=p.final_evals, log_every=p.log_every, diagnostics_every=p.diagnostics_every,
+                        batch_size=p.batch_size, checkpoint_every=0, threads=1)
+        configs = [make_config(a, n, ds, r, s, **protocol) for a, n in variants for r in rhos for s in p.seeds]
+        notes = []
+        if dataset is not None and canonical_dataset(dataset) != canonical_dataset(ds):
+            notes.append(f"The dataset asked for, {canonical_dataset(dataset)}, is replaced by the smoke dataset.")
+        return Runs("smoke", ensure_runs(configs, smoke_dir(p) / "runs"), preset=p, dataset=str(ds), notes=notes)
+    if dataset is None:
+        raise ConfigError("dataset: name the dataset to train on when steps is given")
+    protocol = dict(steps=int(steps), eval_every=int(eval_every), eval_episodes=int(eval_episodes),
+                    final_evals=int(final_evals), diagnostics_every=int(diagnostics_every),
+                    log_every=min(1_000, max(1, int(steps) // 20)), threads=int(threads))
+    configs = [make_config(a, n, dataset, r, s, **protocol) for a, n in variants for r in rhos
+               for s in as_seeds(seeds)]
+    recs = ensure_runs(configs, runs_dir, look_in=[results_dir, runs_dir])
+    return Runs("trained", recs, dataset=dataset)
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+def final_metric(metrics: pd.DataFrame, column: str, fraction: float = 0.1) -> pd.DataFrame:
+    """Per run, the mean of ``column`` over the final ``fraction`` of its logged rows (at least one),
+    with the run's algo, q_normalization, variant, rho, seed."""
+    rows = []
+    for run, m in metrics.dropna(subset=[column]).groupby("run", sort=True):
+        m = m.sort_values("step")
+        n = max(1, int(round(len(m) * fraction)))
+        first = m.iloc[0]
+        rows.append({"run": run, "algo": first["algo"], "q_normalization": first["q_normalization"],
+                     "variant": first["variant"], "rho": float(first["rho"]), "seed": int(first["seed"]),
+                     column: float(m[column].tail(n).mean())})
+    return pd.DataFrame(rows)
+
+
+def run_scores(evals: pd.DataFrame) -> pd.DataFrame:
+    """Per run, Table 1's statistic (``results.run_score`` with the run's own ``final_evals``)."""
+    rows = []
+    for run, ev in evals.groupby("run", sort=True):
+        first = ev.iloc[0]
+        rows.append({"run": run, "algo": first["algo"], "q_normalization": first["q_normalization"],
+                     "variant": first["variant"], "dataset_name": first["dataset_name"], "env": first["env"],
+                     "kind": first["kind"], "rho": float(first["rho"]), "seed": int(first["seed"]),
+                     "steps": int(first["steps"]), "final_evals": int(first["final_evals"]),
+                     "score": results.run_score(ev, int(first["final_evals"]))})
+    return pd.DataFrame(rows)
+
+
+def fmt(x: float, digits: int = 1) -> str:
+    """A number as the book prints it: fixed digits, an en dash for NaN."""
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "–"
+    return f"{x:.{digits}f}"
+
+
+def fmt_steps(n: int) -> str:
+    """1000000 -> 1M, 2000 -> 2k, 300 -> 300."""
+    n = int(n)
+    if n >= 1_000_000 and n % 1_000_000 == 0:
+        return f"{n // 1_000_000}M"
+    if n >= 1_000 and n % 1_000 == 0:
+        return f"{n // 1_000}k"
+    return f"{n:,}"
+
+
+# --------------------------------------------------------------------------- plots
+
+
+def learning_curves(evals: pd.DataFrame, ax=None, hue: str = "variant", palette=None, title: str | None = None,
+                    legend: bool = True):
+    """Score against step, one line per ``hue``, mean over seeds with a 95% bootstrap band
+    (seaborn, fixed seed). Returns the axes."""
+    import matplotlib.pyplot as plt
+    import seaborn as sns
+
+    if ax is None:
+        _, ax = plt.subplots(figsize=(7, 4))
+    if evals.empty:
+        ax.text(0.5, 0.5, "no runs", ha="center", va="center", transform=ax.transAxes, color="0.5")
+    else:
+        sns.lineplot(data=evals, x="step", y="score", hue=hue, palette=palette, errorbar=("ci", 95),
+                     n_boot=1000, seed=0, ax=ax, legend=legend, marker="o", markersize=3)
+    ax.set_xlabel("gradient step")
+    ax.set_ylabel("normalized score")
+    if title:
+        ax.set_title(title)
+    return ax
+
+
+def algo_palette(algos: Iterable[str]) -> dict[str, str]:
+    """Label -> colour, the same colour for an algorithm on every figure."""
+    return {ALGO_LABELS[a]: ALGO_COLORS[a] for a in algos if a in ALGO_COLORS}
+
+
+# --------------------------------------------------------------------------- the datasets' manifest
+
+
+#: The manifest of our datasets, written by ``znsac.generate``.
+MANIFEST = REPO / "data" / "manifest.json"
+
+
+def manifest_tables(path: str | os.PathLike = MANIFEST) -> tuple[pd.DataFrame, pd.DataFrame] | None:
+    """The manifest of our datasets (``znsac.generate.update_manifest``) as two tables, or None if
+    there is no manifest yet.
+
+    Returns:
+      ``(datasets, tasks)``: one row per dataset (task, kind, samples, episodes, the behaviour
+      return mean and std, and the same D4RL-normalized); one row per task (our random and expert
+      reference returns, the D4RL reference returns they stand in for).
+    """
+    from znsac.scores import D4RL_REF_SCORES
+
+    path = repo_path(path)
+    if not path.is_file():
+        return None
+    m = json.loads(path.read_text())
+    rows = []
+    for name, d in sorted(m.get("datasets", {}).items()):
+        parts = dataset_parts(name)
+        rows.append({"dataset": name, "task": parts["env"], "kind": parts["kind"], "samples": d.get("samples"),
+                     "episodes": d.get("episodes"), "return mean": d.get("return_mean"),
+                     "return std": d.get("return_std"), "normalized mean": d.get("normalized_d4rl_mean"),
+                     "normalized std": d.get("normalized_d4rl_std")})
+    datasets = pd.DataFrame(rows)
+    if not datasets.empty:
+        datasets["_k"] = datasets["kind"].map({k: i for i, k in enumerate(TABLE1_KINDS)})
+        datasets = datasets.sort_values(["task", "_k"]).drop(columns="_k").reset_index(drop=True)
+    trows = []
+    for task, t in sorted(m.get("tasks", {}).items()):
+        ref_min, ref_max = D4RL_REF_SCORES.get(task, (float("nan"), float("nan")))
+
+        def get(role, key="mean"):
+            v = t.get(role)
+            return v.get(key) if isinstance(v, dict) else float("nan")
+
+        trows.append({"task": task, "env": t.get("env_id"), "our random return": get("random"),
+                      "our expert return (sampled)": get("expert_sampled"),
+                      "our expert return (deterministic)": get("expert_det"),
+                      "our medium return (sampled)": t.get("medium_return_sampled", {}).get("mean", float("nan"))
+                      if isinstance(t.get("medium_return_sampled"), dict) else float("nan"),
+                      "D4RL random (REF_MIN)": ref_min, "D4RL expert (REF_MAX)": ref_max})
+    return datasets, pd.DataFrame(trows)
+
+
+# --------------------------------------------------------------------------- glue
+
+
+class GluedText:
+    """Plain text whose ``text/plain`` representation is the text itself (no quotes), so that
+    ``{glue}`path::key``` on another page shows it as it is."""
+
+    def __init__(self, text: str):
+        self.text = str(text)
+
+    def __repr__(self) -> str:
+        return self.text
+
+
+def glue_text(key: str, text: str) -> None:
+    """Glue plain ``text`` under ``key``, for ``{glue}`../notebooks/x.ipynb::key``` on any page."""
+    from myst_nb import glue
+
+    glue(key, GluedText(text), display=False)
+
+
+def source_text(runs: Runs) -> str:
+    """How a page names where its numbers come from (plain text)."""
+    if runs.is_smoke:
+        return f"a {SMOKE_LABEL.upper()} ({len(runs.records)} smoke runs of {runs.preset.steps:,} steps)"
+    if runs.source == "study":
+        steps = sorted({int(r.config['steps']) for r in runs.records})
+        return (f"the committed study records ({len(runs.records)} runs; budgets "
+                f"{', '.join(fmt_steps(s) for s in steps)} steps)")
+    return f"runs made for the parameters given ({len(runs.records)} runs)"
+
+
+# --------------------------------------------------------------------------- compute
+
+
+def all_records(results_dir: str | os.PathLike = DEFAULT_RESULTS, preset: str | None = None
+                ) -> tuple[str, list[results.RunRecord]]:
+    """Every finished run under ``results_dir`` (``"study"``), or, if there is none, every finished
+    run of the smoke set of ``preset`` made so far (``"smoke"``)."""
+    recs = _finished([repo_path(results_dir)])
+    if recs:
+        return "study", recs
+    return "smoke", _finished([smoke_dir(smoke_preset(preset)) / "runs"])
+
+
+def compute_table(records: Sequence[results.RunRecord]) -> pd.DataFrame:
+    """What the runs cost, per algorithm: runs, gradient steps, wall-clock time (training with its
+    evaluations, as each run's ``done.json`` records it) and seconds per 1,000 steps, and the device."""
+    rows = []
+    for r in records:
+        done = r.done or {}
+        rows.append({"algo": r.config["algo"], "steps": int(done.get("steps", r.config["steps"])),
+                     "wall_s": float(done.get("wall_s", float("nan"))), "device": r.meta.get("device", "?")})
+    df = pd.DataFrame(rows)
+    if df.empty:
+        return pd.DataFrame(columns=["algorithm", "runs", "steps", "wall-clock hours", "s per 1k steps", "device"])
+    out = (df.groupby("algo").agg(runs=("steps", "size"), steps=("steps", "sum"), wall_s=("wall_s", "sum"),
+                                  device=("device", lambda d: ", ".join(sorted(set(d)))))
+           .reset_index())
+    out["s per 1k steps"] = 1000 * out["wall_s"] / out["steps"]
+    out["wall-clock hours"] = out["wall_s"] / 3600
+    out["algorithm"] = out["algo"].map(lambda a: ALGO_LABELS.get(a, a))
+    return out[["algorithm", "runs", "steps", "wall-clock hours", "s per 1k steps", "device"]]
+
+
+# --------------------------------------------------------------------------- Sphinx: MathJax offline
+
+
+#: Where ``make book`` installs the npm package mathjax@3 (see the Makefile).
+LOCAL_MATHJAX = REPO / "_build" / "mathjax" / "node_modules" / "mathjax"
+
+
+def setup(app):
+    """A Sphinx extension (``_config.yml``): serve MathJax from the local npm package when ``make
+    book`` installed it, so the book renders its equations offline; else leave the CDN default."""
+
+    def use_local_mathjax(app):
+        if (LOCAL_MATHJAX / "es5" / "tex-chtml.js").is_file():
+            app.config.html_static_path = [*app.config.html_static_path, str(LOCAL_MATHJAX)]
+            app.config.mathjax_path = "es5/tex-chtml.js"
+
+    app.connect("builder-inited", use_local_mathjax)
+    return {"parallel_read_safe": True, "parallel_write_safe": True}
