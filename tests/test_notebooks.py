@@ -1,0 +1,217 @@
+"""The notebooks: nbval on each (smoke preset ``tiny``), a papermill run with a budget of its own,
+their parameters and stored outputs, and the helpers of ``znsac.book`` they share."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import nbformat
+import pandas as pd
+import papermill
+import pytest
+
+from znsac import book, results
+from znsac.config import Config
+
+REPO = Path(__file__).resolve().parents[1]
+NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
+NAMES = [p.stem for p in NOTEBOOKS]
+SANITIZE = REPO / "tests" / "nbval_sanitize.cfg"
+CHECK_MARK = "# NBVAL_CHECK_OUTPUT"
+
+
+def tiny_env():
+    return {**os.environ, "ZNSAC_SMOKE_PRESET": "tiny"}
+
+
+# --------------------------------------------------------------------------- the notebooks as files
+
+
+def test_the_five_notebooks_exist():
+    assert {"ablation", "rho_sweep", "gradient_sign", "table1", "figure2"} <= set(NAMES)
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=NAMES)
+def test_one_parameters_cell_with_results_dir_and_smoke(path):
+    nb = nbformat.read(path, as_version=4)
+    tagged = [c for c in nb.cells if "parameters" in c.metadata.get("tags", [])]
+    assert len(tagged) == 1, "exactly one cell tagged 'parameters' (papermill)"
+    names = {line.split("=")[0].strip() for line in tagged[0].source.splitlines() if "=" in line}
+    assert {"results_dir", "smoke", "smoke_preset"} <= names
+    assert nb.metadata["kernelspec"]["name"] == "python3"
+
+
+def test_ablation_has_the_parameters_of_the_issue():
+    nb = nbformat.read(REPO / "notebooks" / "ablation.ipynb", as_version=4)
+    params = next(c for c in nb.cells if "parameters" in c.metadata.get("tags", []))
+    names = {line.split("=")[0].strip() for line in params.source.splitlines() if "=" in line}
+    assert {"rho", "dataset", "algos", "steps", "seeds", "eval_every", "results_dir"} <= names
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=NAMES)
+def test_committed_without_outputs_except_checked_cells(path):
+    """Outputs are made at build time; only the cells nbval compares keep theirs (and must have one)."""
+    nb = nbformat.read(path, as_version=4)
+    for cell in nb.cells:
+        if cell.cell_type != "code":
+            continue
+        if CHECK_MARK in cell.source:
+            assert cell.outputs, f"{path.name}: a {CHECK_MARK} cell needs its stored output"
+        else:
+            assert not cell.outputs and cell.execution_count is None, f"{path.name}: strip the outputs"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=NAMES)
+def test_no_agg_backend(path):
+    text = path.read_text()
+    assert "matplotlib.use(" not in text and "MPLBACKEND" not in text
+
+
+# --------------------------------------------------------------------------- nbval, smoke preset tiny
+
+
+@pytest.fixture(scope="module")
+def empty_results(tmp_path_factory):
+    return tmp_path_factory.mktemp("no_results")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=NAMES)
+def test_nbval(path, tmp_path, empty_results):
+    """Each notebook runs top to bottom under nbval (``--nbval-lax``: the cells marked
+    NBVAL_CHECK_OUTPUT must reproduce their stored output), on the ``tiny`` smoke set because the
+    results directory it is given is empty."""
+    prepared = tmp_path / path.name
+    papermill.execute_notebook(str(path), str(prepared), prepare_only=True,
+                               parameters={"smoke_preset": "tiny", "results_dir": str(empty_results)})
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--nbval-lax", "--nbval-current-env",
+           "--nbval-sanitize-with", str(SANITIZE), "--nbval-cell-timeout", "600", "-o", "addopts=",
+           "--rootdir", str(tmp_path), str(prepared)]
+    proc = subprocess.run(cmd, cwd=REPO, env=tiny_env(), capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-6000:] + proc.stderr[-3000:]
+
+
+@pytest.mark.slow
+def test_papermill_with_a_budget_trains_only_what_is_missing(tmp_path):
+    """``papermill ... -p steps N`` trains the runs of that budget into runs_dir; a second run of
+    the same parameters finds them all and trains nothing."""
+    dataset = book.smoke_dataset(book.smoke_preset("tiny"))
+    params = {"steps": 60, "seeds": 1, "eval_every": 30, "eval_episodes": 1, "dataset": str(dataset),
+              "algos": ["sac_bc"], "results_dir": str(tmp_path / "none"), "runs_dir": str(tmp_path / "runs"),
+              "rho": 5.0}
+    out = tmp_path / "ablation.ipynb"
+    papermill.execute_notebook(str(REPO / "notebooks" / "ablation.ipynb"), str(out), parameters=params,
+                               kernel_name="python3", progress_bar=False, cwd=str(REPO))
+    found = results.find_runs(tmp_path / "runs")
+    assert len(found) == 2  # SAC-BC and ZNSAC-BC, one seed
+    assert {json.loads((p / "config.json").read_text())["config"]["rho"] for p in found} == {5.0}
+    text = out.read_text()
+    assert "training 1 run(s)" in text
+    papermill.execute_notebook(str(REPO / "notebooks" / "ablation.ipynb"), str(out), parameters=params,
+                               kernel_name="python3", progress_bar=False, cwd=str(REPO))
+    assert "training" not in "".join(o.get("text", "") for c in nbformat.read(out, 4).cells
+                                     if c.cell_type == "code" for o in c.outputs)
+    assert len(results.find_runs(tmp_path / "runs")) == 2
+
+
+# --------------------------------------------------------------------------- znsac.book
+
+
+def test_paper_table1_is_the_papers():
+    t = book.paper_table1()
+    assert len(t) == 40
+    get = {(r.algo, r.env, r.kind): r.score for r in t.itertuples()}
+    # a few cells read off the paper's Table 1
+    assert get[("td3_bc", "ant", "expert")] == 117
+    assert get[("td3_bc", "hopper", "medium-replay")] == 25
+    assert get[("sac_bc", "hopper", "random")] == 33
+    assert get[("sac_bc", "walker2d", "random")] == 2
+    assert get[("sac_bc", "halfcheetah", "medium-expert")] == 90
+
+
+def test_canonical_algo_and_labels():
+    assert book.canonical_algo("sac_bc", "zscore") == "znsac_bc"
+    assert book.canonical_algo("znsac_bc", "mean_abs") == "sac_bc"
+    assert book.canonical_algo("td3_bc", "zscore") == "td3_bc"
+    assert book.variant_label("sac_bc", "zscore") == "ZNSAC-BC"
+    assert book.variant_label("td3_bc", "zscore") == "TD3-BC + z-score"
+    assert book.variant_label("td3_bc", "mean_abs") == "TD3-BC"
+
+
+def test_configs_of_a_variant_equal_the_algorithms_own():
+    """SAC-BC with the z-score is exactly ZNSAC-BC's config, so both share one run directory."""
+    a = book.make_config("sac_bc", "zscore", "hopper-medium", 2.5, 0)
+    b = Config(algo="znsac_bc", dataset="hopper-medium", rho=2.5, seed=0)
+    assert a == b
+    assert book.run_dir_name(a) == book.run_dir_name(b)
+
+
+def test_run_dir_name_differs_per_protocol():
+    a = book.make_config("td3_bc", "mean_abs", "hopper-medium", 2.5, 0, steps=1000)
+    b = book.make_config("td3_bc", "mean_abs", "hopper-medium", 2.5, 0, steps=2000)
+    assert book.run_dir_name(a) != book.run_dir_name(b)
+    assert book.run_dir_name(a) == book.run_dir_name(a.replace(device="cpu", threads=1))
+
+
+def test_repo_path_is_relative_to_the_repository():
+    assert book.repo_path("data/results") == REPO / "data" / "results"
+    assert book.repo_path("/tmp/x") == Path("/tmp/x")
+
+
+def test_fmt():
+    assert book.fmt(1.234) == "1.2" and book.fmt(float("nan")) == "–" and book.fmt(-0.04) == "-0.0"
+    assert book.fmt_steps(1_000_000) == "1M" and book.fmt_steps(2000) == "2k" and book.fmt_steps(250) == "250"
+    assert book.as_seeds(3) == [0, 1, 2] and book.as_seeds([4, 7]) == [4, 7]
+
+
+def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5):
+    cfg = Config(algo=algo, dataset=dataset, seed=seed, steps=steps, final_evals=2, rho=rho)
+    run = root / book.run_dir_name(cfg)
+    run.mkdir(parents=True)
+    results.atomic_write_json(run / results.CONFIG_FILE, {"config": cfg.to_dict(), "meta": {"env": "hopper"}})
+    rows = [{"step": (i + 1) * steps // len(scores), "wall_s": float(i), "return_mean": 1.0, "score": s}
+            for i, s in enumerate(scores)]
+    results.atomic_write_text(run / results.EVALS_FILE, results.rows_to_csv(rows))
+    results.atomic_write_json(run / results.DONE_FILE, {"status": "done", "steps": steps, "wall_s": 2.0})
+    return run
+
+
+def test_study_runs_are_read_and_the_largest_budget_kept(tmp_path):
+    fake_run(tmp_path, "td3_bc", "hopper-medium", 0, 1000, [1.0, 2.0, 3.0])
+    fake_run(tmp_path, "td3_bc", "znsac-hopper-medium-v5", 1, 1000, [3.0, 4.0, 5.0])
+    fake_run(tmp_path, "td3_bc", "hopper-medium", 0, 100, [9.0])            # smaller budget: dropped
+    fake_run(tmp_path, "sac_bc", "hopper-medium", 0, 1000, [7.0, 8.0])      # another variant
+    fake_run(tmp_path, "td3_bc", "hopper-medium", 0, 1000, [0.0, 0.0], rho=5.0)
+    runs = book.get_runs([("td3_bc", "mean_abs")], dataset="hopper-medium", rhos=[2.5], results_dir=str(tmp_path))
+    assert runs.source == "study" and len(runs.records) == 2
+    t = results.table1(runs.evals(), group=("variant", "dataset_name"))
+    assert t["mean"].tolist() == [(2.5 + 4.5) / 2] and t["dataset_name"].tolist() == ["znsac-hopper-medium-v5"]
+    assert "Study results" in book.banner_html(runs)
+    with pytest.raises(Exception, match="no finished runs"):
+        book.get_runs([("znsac_bc", "zscore")], dataset="hopper-medium", rhos=[2.5], results_dir=str(tmp_path),
+                      smoke=False)
+
+
+def test_compute_table(tmp_path):
+    fake_run(tmp_path, "td3_bc", "hopper-medium", 0, 1000, [1.0])
+    fake_run(tmp_path, "td3_bc", "hopper-medium", 1, 1000, [1.0])
+    source, recs = book.all_records(tmp_path)
+    t = book.compute_table(recs)
+    assert source == "study"
+    assert t["runs"].tolist() == [2] and t["steps"].tolist() == [2000]
+    assert t["s per 1k steps"].tolist() == [pytest.approx(2.0)]
+
+
+def test_manifest_tables(tmp_path):
+    assert book.manifest_tables(tmp_path / "missing.json") is None
+    m = {"datasets": {"znsac-hopper-random-v5": {"samples": 10, "episodes": 2, "return_mean": 18.0, "return_std": 1.0,
+                                                 "normalized_d4rl_mean": 1.2, "normalized_d4rl_std": 0.1}},
+         "tasks": {"hopper": {"env_id": "Hopper-v5", "random": {"mean": 18.0}, "expert_sampled": {"mean": 3000.0},
+                              "expert_det": {"mean": 3100.0}}}}
+    (tmp_path / "m.json").write_text(json.dumps(m))
+    datasets, tasks = book.manifest_tables(tmp_path / "m.json")
+    assert datasets.loc[0, "kind"] == "random" and datasets.loc[0, "samples"] == 10
+    assert tasks.loc[0, "our expert return (sampled)"] == 3000.0
+    assert tasks.loc[0, "D4RL expert (REF_MAX)"] == pytest.approx(3234.3)
