@@ -17,8 +17,13 @@ $(STAMP): requirements.txt pyproject.toml
 
 install: $(STAMP)
 
-# The book, built offline from the committed run records (warnings are errors).
+# The book, built offline from the committed run records (warnings are errors); where data/results
+# holds no records for a page, its notebook makes a small smoke set under _build/smoke/ (labelled so).
+# MathJax comes from the npm package, so that the equations render without a network.
+MATHJAX := _build/mathjax/node_modules/mathjax/es5/tex-chtml.js
 book: $(STAMP)
+	@test -f $(MATHJAX) || npm install --silent --no-audit --no-fund --no-package-lock --prefix _build/mathjax mathjax@3.2.2 \
+	  || echo "make: npm unavailable: the book's equations will load MathJax from its CDN when viewed"
 	$(BIN)/jupyter-book build . -W -n --keep-going
 
 # Unit tests and the notebooks' nbval checks.

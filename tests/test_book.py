@@ -1,0 +1,126 @@
+"""The book builds offline with warnings as errors, every chapter is there, and every figure a page
+references is present in the HTML (a build into a temporary directory, smoke preset ``tiny``)."""
+
+import os
+import re
+import subprocess
+import sys
+from html.parser import HTMLParser
+from pathlib import Path
+from urllib.parse import unquote, urlparse
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+CHAPTERS = ["book/index", "book/intro", "book/method", "book/data", "book/results", "notebooks/table1",
+            "notebooks/figure2", "book/ablations", "notebooks/ablation", "notebooks/rho_sweep",
+            "notebooks/gradient_sign", "book/findings", "book/reproducing", "book/api"]
+#: Pages that must show at least one figure.
+WITH_FIGURES = ["notebooks/figure2", "notebooks/ablation", "notebooks/rho_sweep", "notebooks/gradient_sign"]
+
+
+class _Refs(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.images, self.tables = [], 0
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "img" and a.get("src"):
+            self.images.append(a["src"])
+        if tag == "table":
+            self.tables += 1
+
+
+def page_refs(html_file: Path) -> _Refs:
+    p = _Refs()
+    p.feed(html_file.read_text(encoding="utf-8"))
+    return p
+
+
+def toc_files() -> list[str]:
+    toc = yaml.safe_load((REPO / "_toc.yml").read_text())
+    out = [toc["root"]]
+
+    def walk(entries):
+        for e in entries or []:
+            out.append(e["file"])
+            walk(e.get("sections"))
+
+    walk(toc.get("chapters"))
+    return out
+
+
+def test_toc_has_every_chapter_of_the_issue():
+    assert toc_files() == CHAPTERS
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    out = tmp_path_factory.mktemp("book")
+    env = {**os.environ, "ZNSAC_SMOKE_PRESET": os.environ.get("ZNSAC_SMOKE_PRESET", "tiny")}
+    env.pop("MPLBACKEND", None)  # the kernel's inline backend draws the figures; Agg would drop them
+    cmd = [str(Path(sys.executable).with_name("jupyter-book")), "build", str(REPO), "-W", "-n", "--keep-going",
+           "--path-output", str(out)]
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=1500)
+    log = proc.stdout + proc.stderr
+    assert proc.returncode == 0, "jupyter-book build failed:\n" + "\n".join(
+        line for line in log.splitlines() if "WARNING" in line or "ERROR" in line or "Error" in line)[-8000:]
+    return out / "_build" / "html"
+
+
+@pytest.mark.slow
+def test_every_chapter_is_built(built):
+    for doc in CHAPTERS:
+        assert (built / f"{doc}.html").is_file(), doc
+
+
+@pytest.mark.slow
+def test_every_image_a_page_references_is_in_the_html(built):
+    pages = sorted(built.rglob("*.html"))
+    assert pages
+    checked = 0
+    for page in pages:
+        for src in page_refs(page).images:
+            url = urlparse(src)
+            if url.scheme == "data":
+                continue
+            assert not url.scheme and not url.netloc, f"{page.relative_to(built)}: external image {src}"
+            target = (page.parent / unquote(url.path)).resolve()
+            assert target.is_file() and target.stat().st_size > 0, f"{page.relative_to(built)}: missing {src}"
+            checked += 1
+    assert checked >= len(WITH_FIGURES)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("doc", WITH_FIGURES)
+def test_figure_pages_show_figures(built, doc):
+    refs = page_refs(built / f"{doc}.html")
+    assert any(src.endswith((".png", ".svg", ".jpg")) for src in refs.images), f"{doc}: no figure"
+
+
+@pytest.mark.slow
+def test_table1_page_shows_the_table_and_passes_its_checks(built):
+    page = built / "notebooks" / "table1.html"
+    text = page.read_text(encoding="utf-8")
+    assert page_refs(page).tables >= 2
+    assert "every number shown equals the one recomputed from the run records" in text
+
+
+@pytest.mark.slow
+def test_smoke_pages_say_so(built):
+    """Without study records every results page carries the smoke banner."""
+    has_records = any((REPO / "data" / "results").rglob("done.json")) if (REPO / "data" / "results").exists() else False
+    for doc in ("notebooks/table1", "notebooks/figure2", "notebooks/ablation"):
+        text = (built / f"{doc}.html").read_text(encoding="utf-8")
+        if not has_records:
+            assert "Smoke run, not study results" in text, doc
+
+
+@pytest.mark.slow
+def test_findings_glue_resolved(built):
+    text = (built / "book" / "findings.html").read_text(encoding="utf-8")
+    assert "No key" not in text and "IPython.core.display" not in text
+    # a glued value: the largest difference between printed eq (4) and the exact gradient
+    assert re.search(r"differ by up to\s*<code[^>]*><span[^>]*>\d+\.\d+</span>", text)
