@@ -1,4 +1,4 @@
-r"""The paper's equations (2)-(14), one pure function each, on torch tensors.
+r"""The paper's equations (2)-(14), and its baselines' IQL and BCQ, one pure function each, on torch tensors.
 
 Shape convention. Leading dimensions ``...`` index independent agents (``K`` stacked agents, or
 none for a single agent); ``B`` is the mini-batch and ``A`` the action dimension. Q-values are
@@ -17,6 +17,7 @@ This module imports nothing of znsac.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 
 import torch
@@ -434,3 +435,274 @@ def soft_update(*, target: nn.Module | Iterable[torch.Tensor], source: nn.Module
     if len(t) != len(s):
         raise ValueError(f"source has {len(s)} tensors but target has {len(t)}")
     torch._foreach_lerp_(t, s, tau)
+
+
+# --------------------------------------------------------------------------- baselines: IQL
+#
+# Implicit Q-learning (Kostrikov, Nair & Levine 2021, "Offline Reinforcement Learning with Implicit
+# Q-Learning"), as the authors' code ikostrikov/implicit_q_learning (critic.py, actor.py,
+# learner.py, train_offline.py) computes it; CORL's algorithms/offline/iql.py is the PyTorch port.
+
+
+def expectile_loss(diff: torch.Tensor, expectile: Coefficient = 0.7) -> torch.Tensor:
+    r"""IQL's value loss (its eq. 5): the asymmetric squared error of expectile regression.
+
+    .. math:: L_2^\tau(u) = \frac1B \sum_i |\tau - \mathbb{1}(u_i < 0)|\, u_i^2,
+              \qquad u_i = Q_{\hat\theta}(s_i, a_i) - V_\psi(s_i)
+
+    Positive errors (Q above V) weigh :math:`\tau`, negative ones :math:`1 - \tau`; with
+    :math:`\tau > 0.5` the minimiser :math:`V` is an upper expectile of Q over the data's actions
+    (:math:`\tau = 0.5` is half the mean squared error).
+
+    Args:
+      diff: ``(..., B)``, :math:`u = Q - V`; pass Q detached (the target critic's, in IQL), so that
+        the gradient reaches only V.
+      expectile: :math:`\tau \in (0, 1)`, float or ``(...)``; 0.7 for the locomotion tasks
+        (configs/mujoco_config.py).
+    Returns:
+      ``(...)``.
+
+    Differences: none in value. At :math:`u = 0` the original weighs by :math:`1 - \tau`
+    (``where(diff > 0, tau, 1 - tau)``) and CORL by :math:`\tau`; the term is 0 there either way.
+    """
+    _check_ndim("diff", diff, 1)
+    tau = _per_agent(expectile, 1)
+    weight = torch.abs(tau - (diff < 0).to(diff.dtype))
+    return (weight * diff.pow(2)).mean(-1)
+
+
+def iql_advantage_weights(adv: torch.Tensor, beta: Coefficient = 3.0, max_weight: float = 100.0) -> torch.Tensor:
+    r"""IQL's advantage weights of its policy extraction (eq. 7), clipped, without gradient.
+
+    .. math:: w_i = \min\big(\exp(\beta\, A_i),\ w_{max}\big), \qquad A_i = Q_{\hat\theta}(s_i, a_i) - V_\psi(s_i)
+
+    Args:
+      adv: ``(..., B)``, the advantage of the data actions.
+      beta: inverse temperature :math:`\beta` (the original's ``temperature``), float or ``(...)``;
+        3.0 for locomotion. :math:`\beta = 0` gives weights 1: plain behavioural cloning.
+      max_weight: :math:`w_{max}`, 100 in the original (``jnp.minimum(exp_a, 100.0)``) and CORL
+        (``EXP_ADV_MAX``). ``exp`` may overflow to ``inf`` first; the clip maps it to ``max_weight``.
+    Returns:
+      ``(..., B)``, detached.
+    """
+    _check_ndim("adv", adv, 1)
+    return torch.exp(_per_agent(beta, 1) * adv.detach()).clamp(max=max_weight)
+
+
+def awr_actor_loss(log_prob: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    r"""IQL's policy loss (eq. 7): advantage-weighted behavioural cloning, to minimise.
+
+    .. math:: L_\pi(\phi) = -\frac1B \sum_i w_i \log \pi_\phi(a_i | s_i)
+
+    Args:
+      log_prob: ``(..., B)``, the policy's log-density of the *data* actions (summed over
+        action dims).
+      weights: ``(..., B)``, from ``iql_advantage_weights`` (no gradient).
+    Returns:
+      ``(...)``.
+    """
+    _check_same_shape("log_prob", log_prob, "weights", weights)
+    return -(weights.detach() * log_prob).mean(-1)
+
+
+def iql_q_target(reward: torch.Tensor, done: torch.Tensor, next_v: torch.Tensor, gamma: float = 0.99) -> torch.Tensor:
+    r"""IQL's Q target (eq. 6): :math:`y = r + \gamma (1 - d)\, V_\psi(s')`, no gradient.
+
+    The bootstrap is the learnt state value, not a Q at a policy's action: IQL never queries Q
+    outside the data's actions.
+
+    Args:
+      reward, done, next_v: ``(..., B)``; ``next_v`` is the value net at ``s'`` (the one just
+        updated, in the original's order).
+    Returns:
+      ``(..., B)``, detached.
+
+    Equivalence (tested): ``soft_td_target(r, d, next_v)``.
+    """
+    return soft_td_target(reward, done, next_v, gamma)
+
+
+def cosine_lr(base_lr: float, step: int, total_steps: int) -> float:
+    r"""The cosine-decayed learning rate of IQL's actor for its ``step``-th update (0-based).
+
+    .. math:: \eta_t = \eta_0 \cdot \tfrac12 \big(1 + \cos(\pi \min(t, T) / T)\big)
+
+    As ``optax.cosine_decay_schedule(-actor_lr, max_steps)`` in the original (whose count starts
+    at 0, so the first update uses :math:`\eta_0`) and ``CosineAnnealingLR(opt, max_steps)``
+    stepped after each update in CORL; it reaches 0 at :math:`t = T`.
+
+    Args:
+      base_lr: :math:`\eta_0`.
+      step: :math:`t \ge 0`, updates already made.
+      total_steps: :math:`T \ge 1`, the run's length.
+    Returns:
+      a float.
+    """
+    if total_steps < 1 or step < 0:
+        raise ValueError(f"cosine_lr: need step >= 0 and total_steps >= 1, got {step} and {total_steps}")
+    return base_lr * 0.5 * (1.0 + math.cos(math.pi * min(step, total_steps) / total_steps))
+
+
+def trajectory_returns(reward: torch.Tensor, done: torch.Tensor, obs: torch.Tensor, next_obs: torch.Tensor,
+                       atol: float = 1e-6) -> torch.Tensor:
+    r"""Undiscounted returns of the trajectories of a transition set, split as the IQL authors do.
+
+    Transition :math:`i` ends a trajectory when ``done[i]`` or when
+    :math:`\|s'_i - s_{i+1}\| > 10^{-6}` (the next transition does not continue it: a dropped
+    timeout of ``d4rl.qlearning_dataset``, or a stored ``next_observations``); the last transition
+    always ends one, so a trailing incomplete piece counts as a trajectory. This is
+    ``dataset_utils.split_into_trajectories`` of ikostrikov/implicit_q_learning with the
+    ``dones_float`` of its ``D4RLDataset``.
+
+    Args:
+      reward, done: ``(N,)``, in dataset order.
+      obs, next_obs: ``(N, obs_dim)``.
+      atol: the distance above which ``next_obs[i]`` and ``obs[i + 1]`` differ.
+    Returns:
+      ``(E,)`` float64, one return per trajectory, in order.
+    """
+    _check_same_shape("reward", reward, "done", done)
+    _check_same_shape("obs", obs, "next_obs", next_obs)
+    if reward.ndim != 1 or obs.ndim != 2 or obs.shape[0] != reward.shape[0] or reward.shape[0] == 0:
+        raise ValueError(f"trajectory_returns: need reward (N,) and obs (N, obs_dim) with N >= 1, "
+                         f"got {tuple(reward.shape)} and {tuple(obs.shape)}")
+    ends = done.to(torch.bool).clone()
+    ends[:-1] |= torch.linalg.vector_norm((next_obs[:-1] - obs[1:]).double(), dim=-1) > atol
+    ends[-1] = True
+    csum = torch.cat([torch.zeros(1, dtype=torch.float64, device=reward.device), reward.double().cumsum(0)])
+    stops = torch.nonzero(ends).squeeze(-1) + 1
+    starts = torch.cat([stops.new_zeros(1), stops[:-1]])
+    return csum[stops] - csum[starts]
+
+
+def iql_reward_scale(returns: torch.Tensor, target: float = 1000.0) -> float:
+    r"""The factor IQL multiplies locomotion rewards by: :math:`1000 / (\max_j R_j - \min_j R_j)`.
+
+    ``normalize`` in the original's train_offline.py (and CORL's ``modify_reward``): rewards are
+    divided by the spread of the dataset's trajectory returns and multiplied by 1000, so that every
+    dataset's returns span 1000 whatever its task and quality.
+
+    Args:
+      returns: ``(E,)`` trajectory returns (``trajectory_returns``), at least two different.
+      target: the spread after scaling, 1000.
+    Returns:
+      a float, to multiply every reward of the dataset by.
+    """
+    returns = torch.as_tensor(returns, dtype=torch.float64)
+    if returns.ndim != 1 or returns.numel() < 2:
+        raise ValueError(f"iql_reward_scale: need at least two trajectory returns, got shape {tuple(returns.shape)}")
+    spread = float(returns.max() - returns.min())
+    if not (math.isfinite(spread) and spread > 0):
+        raise ValueError(f"iql_reward_scale: the returns' spread must be finite and > 0, got {spread}")
+    return target / spread
+
+
+# --------------------------------------------------------------------------- baselines: BCQ
+#
+# Batch-Constrained deep Q-learning (Fujimoto, Meger & Precup 2019, "Off-Policy Deep Reinforcement
+# Learning without Exploration"), as the authors' code sfujim/BCQ (continuous_BCQ/BCQ.py) computes it.
+
+
+def vae_kl(mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    r"""KL divergence of the VAE's posterior :math:`N(\mu, \sigma^2)` from :math:`N(0, I)`, averaged over
+    batch *and* latent dims as sfujim/BCQ computes it.
+
+    .. math:: D = -\frac{1}{2BL} \sum_{i,j} \big(1 + \log \sigma_{ij}^2 - \mu_{ij}^2 - \sigma_{ij}^2\big)
+
+    Args:
+      mean, log_std: ``(..., B, L)``, the encoder's outputs (log-std already clamped).
+    Returns:
+      ``(...)``.
+
+    Differences: the true KL of a diagonal Gaussian sums over the ``L`` latent dims; the original's
+    ``.mean()`` averages over them, so this is the KL divided by ``L`` (kept, as the 0.5 weight of
+    ``vae_loss`` was tuned with it).
+    """
+    _check_same_shape("mean", mean, "log_std", log_std)
+    _check_ndim("mean", mean, 2)
+    return -0.5 * (1.0 + 2.0 * log_std - mean.pow(2) - torch.exp(2.0 * log_std)).mean((-2, -1))
+
+
+def vae_loss(recon: torch.Tensor, action: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor,
+             kl_weight: float = 0.5) -> torch.Tensor:
+    r"""BCQ's generative-model loss: reconstruction MSE plus half the KL term.
+
+    .. math:: L(\omega) = \frac{1}{BA}\sum_{i,j} (\tilde a_{ij} - a_{ij})^2 + 0.5\, D(\mu, \sigma)
+
+    with :math:`\tilde a = ` decoder(s, z), :math:`z = \mu + \sigma \epsilon` (``ConditionalVAE``)
+    and :math:`D` = ``vae_kl``, exactly ``recon_loss + 0.5 * KL_loss`` of sfujim/BCQ.
+
+    Args:
+      recon, action: ``(..., B, A)``.
+      mean, log_std: ``(..., B, L)``.
+      kl_weight: 0.5 as the original.
+    Returns:
+      ``(...)``.
+    """
+    _check_same_shape("action", action, "recon", recon)
+    return (recon - action).pow(2).mean((-2, -1)) + kl_weight * vae_kl(mean, log_std)
+
+
+def perturb_action(action: torch.Tensor, xi: torch.Tensor, phi: float = 0.05, max_action: float = 1.0) -> torch.Tensor:
+    r"""BCQ's perturbation: :math:`a + \xi_\phi(s, a, \Phi)`, clipped to the action box.
+
+    .. math:: \mathrm{clip}\big(a + \Phi\, a_{max}\, \xi,\ -a_{max},\ a_{max}\big), \qquad \xi \in [-1, 1]
+
+    Args:
+      action: ``(..., B, A)``, a sample of the generative model.
+      xi: ``(..., B, A)``, the perturbation network's ``tanh`` output.
+      phi: :math:`\Phi`, the largest perturbation as a fraction of ``max_action``; 0.05.
+      max_action: :math:`a_{max}`.
+    Returns:
+      ``(..., B, A)``; gradient flows through ``xi`` (and ``action``) except where clipped.
+    """
+    _check_same_shape("action", action, "xi", xi)
+    return (action + phi * max_action * xi).clamp(-max_action, max_action)
+
+
+def bcq_target(reward: torch.Tensor, done: torch.Tensor, q1_next: torch.Tensor, q2_next: torch.Tensor,
+               lam: Coefficient = 0.75, gamma: float = 0.99) -> torch.Tensor:
+    r"""BCQ's target: soft clipped double Q, maximised over the sampled next actions, no gradient.
+
+    .. math:: y = r + \gamma (1 - d) \max_{j \le n} \big[\lambda \min(Q'_1, Q'_2)(s', a_j)
+              + (1 - \lambda) \max(Q'_1, Q'_2)(s', a_j)\big]
+
+    where :math:`a_j = a'_j + \xi_{\phi'}(s', a'_j)`, :math:`a'_j \sim G_\omega(s')`, ``n``
+    samples per next state (10 in the original).
+
+    Args:
+      reward, done: ``(..., B)``.
+      q1_next, q2_next: ``(..., B, n)``, the target critic's heads at the ``n`` perturbed samples
+        of each next state (the original's ``repeat_interleave(next_state, 10, 0)`` viewed as
+        ``(B, 10)``).
+      lam: :math:`\lambda`, 0.75; float or ``(...)``.
+      gamma: discount.
+    Returns:
+      ``(..., B)``, detached.
+
+    Equivalence (tested): with :math:`\lambda = 1` and ``n = 1`` this is ``td3_target``.
+    """
+    _check_same_shape("q1_next", q1_next, "q2_next", q2_next)
+    if q1_next.shape[:-1] != reward.shape:
+        raise ValueError(f"q1_next has shape {tuple(q1_next.shape)}, which does not fit reward of shape {tuple(reward.shape)}")
+    lam = _per_agent(lam, 2)
+    mixed = lam * torch.minimum(q1_next, q2_next) + (1.0 - lam) * torch.maximum(q1_next, q2_next)
+    return soft_td_target(reward, done, mixed.max(-1).values, gamma)
+
+
+def select_by_q(actions: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    r"""BCQ's action selection: of ``n`` candidate actions per state, the one of highest Q.
+
+    .. math:: \pi(s) = \arg\max_{a_j} Q_1(s, a_j)
+
+    Args:
+      actions: ``(..., N, n, A)``, ``n`` candidates for each of ``N`` states.
+      q: ``(..., N, n)``, their values (the original uses the first critic head). Ties go to the
+        first candidate, as ``argmax``.
+    Returns:
+      ``(..., N, A)``.
+    """
+    if q.shape != actions.shape[:-1]:
+        raise ValueError(f"q has shape {tuple(q.shape)}, expected {tuple(actions.shape[:-1])}")
+    idx = q.argmax(-1, keepdim=True).unsqueeze(-1).expand(*q.shape[:-1], 1, actions.shape[-1])
+    return actions.gather(-2, idx).squeeze(-2)
