@@ -1,4 +1,4 @@
-r"""The agents: TD3-BC, SAC-BC, ZNSAC-BC and online SAC, as thin wiring of ``znsac.equations``.
+r"""The agents: TD3-BC, SAC-BC, ZNSAC-BC, online SAC and the baselines IQL and BCQ, as thin wiring of ``znsac.equations``.
 
 Each agent holds ``K`` independent agents stacked along a leading dimension (``znsac.networks``)
 and one ``torch.Generator`` per agent, seeded from its seed. The generator initialises that agent's
@@ -21,6 +21,10 @@ log alpha              --                                    on actor steps, if 
 critic target          on actor steps, after the actor       same
 actor target           on actor steps, after the actor       same, if ``target_actor`` (not sac)
 =====================  ====================================  ====================================
+
+The baselines ``IQLAgent`` and ``BCQAgent`` step every network on every update, in their original
+code's order; their docstrings give it, and ``test_baselines`` checks it through what each network
+reads.
 
 Gradients: the critic step computes its target without gradient, so it never touches the actor;
 the actor step runs the critic with its parameters frozen (``requires_grad`` off), so the critic's
@@ -57,12 +61,19 @@ import math
 from collections.abc import Iterable, Sequence
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from znsac.config import Config
 from znsac.equations import (
+    awr_actor_loss,
+    bcq_target,
+    cosine_lr,
     critic_loss,
+    expectile_loss,
+    iql_advantage_weights,
+    iql_q_target,
     paper_eq4_gradient,
     rl_bc_action_gradient,
     rl_bc_actor_loss,
@@ -74,12 +85,25 @@ from znsac.equations import (
     soft_update,
     td3_target,
     td3bc_lambda,
+    select_by_q,
     temperature_loss,
+    vae_kl,
+    vae_loss,
     znsac_actor_loss,
     zscore,
 )
 from znsac.errors import ConfigError
-from znsac.networks import DeterministicActor, TanhGaussianActor, TwinCritic, make_generators
+from znsac.networks import (
+    IQL_LOG_STD_MAX,
+    ConditionalVAE,
+    DeterministicActor,
+    GaussianActor,
+    PerturbationActor,
+    TanhGaussianActor,
+    TwinCritic,
+    ValueNet,
+    make_generators,
+)
 
 #: Keys of the metrics every update returns (the SAC family adds ``SAC_METRICS``).
 METRICS = ("critic_loss", "q_mean", "actor_loss", "bc_mse", "rl_weight", "q_pi_mean", "actor_updated")
@@ -89,6 +113,12 @@ DIAGNOSTICS = ("dq_da_abs_mean", "sign_agree_exact", "sign_agree_eq4", "pi_minus
                "pi_minus_a_std", "pi_minus_a_q10", "pi_minus_a_q50", "pi_minus_a_q90", "half_lam")
 #: The metrics an actor step produces (carried over to the updates without one).
 _ACTOR_METRICS = ("actor_loss", "bc_mse", "rl_weight", "q_pi_mean")
+#: Keys of the metrics every IQL update returns (see ``IQLAgent``).
+IQL_METRICS = ("critic_loss", "q_mean", "actor_loss", "value_loss", "v_mean", "adv_mean", "awr_weight_mean",
+               "awr_weight_clipped", "actor_lr", "policy_log_std", "bc_mse", "actor_updated")
+#: Keys of the metrics every BCQ update returns (see ``BCQAgent``).
+BCQ_METRICS = ("critic_loss", "q_mean", "actor_loss", "vae_loss", "vae_recon", "vae_kl", "target_mean",
+               "q_pi_mean", "perturbation_abs_mean", "actor_updated")
 
 
 class Batch(NamedTuple):
@@ -266,7 +296,7 @@ class _ActorTerms(NamedTuple):
 
 
 class Agent:
-    r"""What TD3-BC and the SAC family share: generators, precision, optimisers, checkpoints.
+    r"""What every agent shares: generators, precision, optimisers, checkpoints.
 
     Attributes:
       k: number of stacked agents.
@@ -593,6 +623,294 @@ class SACBCAgent(Agent):
         return action
 
 
+# --------------------------------------------------------------------------- baselines
+
+
+def _baseline_seed(seed: int, stream: int) -> int:
+    """The seed of an extra per-agent noise stream, independent of the agent's own ``seed``
+    (the training runner's sampler uses stream 1)."""
+    return int(np.random.SeedSequence([int(seed), int(stream)]).generate_state(1)[0])
+
+
+class IQLAgent(Agent):
+    r"""Implicit Q-learning (Kostrikov, Nair & Levine 2021), as the authors' ``learner.py``, ``K`` at a time.
+
+    Networks (2 x ``hidden`` ReLU each, initialised from the agent's generator in this order):
+    the Gaussian policy (``GaussianActor``: ``tanh`` mean, state-independent log-std), the twin
+    critic :math:`Q_{\theta_1}, Q_{\theta_2}` and its target copy, the value net :math:`V_\psi`.
+    No target actor, no target value net.
+
+    One ``update``, every network on every step, in the original's order:
+
+    1. ``steps += 1``;
+    2. value step (IQL eq. 5): :math:`u = \min(Q'_1, Q'_2)(s, a) - V(s)` with the *target*
+       critic at the data actions, loss ``expectile_loss(u, expectile)``, Adam ``value_lr``;
+    3. actor step (eq. 7): advantages :math:`A = \min(Q'_1, Q'_2)(s, a) - V(s)` with the value
+       net *just updated*, weights ``iql_advantage_weights(A, beta, max_weight)``, loss
+       ``awr_actor_loss(log pi(a|s), w)``; Adam at ``cosine_lr(actor_lr, steps - 1, config.steps)``
+       if ``actor_schedule == "cosine"``, else ``actor_lr``;
+    4. Q step (eq. 6): :math:`y = ` ``iql_q_target(r, d, V(s'))`` with the updated value net,
+       loss ``mse(Q1, y) + mse(Q2, y)`` as the original (``2 * critic_loss``), Adam ``critic_lr``;
+    5. soft update of the target critic (eq. 14) with ``tau``.
+
+    No step reads another network's gradient: every cross-network quantity is computed without
+    gradient, so each loss moves only its own network.
+
+    Metrics (``IQL_METRICS``, each ``(K,)``): ``critic_loss`` (step 4's), ``q_mean`` (both heads
+    at the data), ``value_loss``, ``v_mean`` (V before its step), ``adv_mean`` (step 3's
+    advantages), ``awr_weight_mean``, ``awr_weight_clipped`` (fraction of weights at
+    ``max_weight``), ``actor_loss``, ``actor_lr`` (the rate step 3 used), ``policy_log_std``
+    (mean clamped log-std), ``bc_mse`` (mean squared distance of the policy's mean, after its
+    step, from the data action), ``actor_updated`` (1.0). ``diagnostics`` is accepted and ignored: the Section 4
+    diagnostics are of RL-BC actor losses, which IQL does not have.
+    """
+
+    def __init__(self, config: Config, obs_dim: int, act_dim: int, seeds: Sequence[int], device, rho, max_action):
+        super().__init__(config, obs_dim, act_dim, seeds, device, rho, max_action)
+        hidden = (config.hidden,) * config.depth
+        self.actor = GaussianActor(self.generators, obs_dim, act_dim, hidden, self.max_action,
+                                   config.iql_log_std_min, IQL_LOG_STD_MAX)
+        self.critic = TwinCritic(self.generators, obs_dim, act_dim, hidden)
+        self.value = ValueNet(self.generators, obs_dim, hidden)
+        self.critic_target = _target_copy(self.critic)
+        self.actor_opt = _adam(self.actor.parameters(), config.actor_lr)
+        self.critic_opt = _adam(self.critic.parameters(), config.critic_lr)
+        self.value_opt = _adam(self.value.parameters(), config.value_lr)
+        self._critic_params = list(self.critic.parameters())
+        self._critic_target_params = list(self.critic_target.parameters())
+        self._actor_metrics = {}
+
+    def _modules(self):
+        return {"actor": self.actor, "critic": self.critic, "critic_target": self.critic_target, "value": self.value,
+                "actor_opt": self.actor_opt, "critic_opt": self.critic_opt, "value_opt": self.value_opt}
+
+    def actor_lr(self) -> float:
+        """The learning rate of the actor's next update (``steps`` updates made so far)."""
+        cfg = self.config
+        if cfg.actor_schedule == "cosine":
+            return cosine_lr(cfg.actor_lr, self.steps, cfg.steps)
+        return cfg.actor_lr
+
+    def update(self, batch: Batch, diagnostics: bool = False) -> dict[str, Tensor]:
+        """One IQL iteration; see the class docstring. Returns ``IQL_METRICS``."""
+        self._check_batch(batch)
+        cfg = self.config
+        lr = self.actor_lr()
+        self.steps += 1
+
+        # Value step (eq. 5): expectile regression of V on the target critic's min Q at the data.
+        with torch.no_grad(), self._precision():
+            q_target = self.critic_target(batch.obs, batch.action)
+        q_data = torch.minimum(q_target[:, 0], q_target[:, 1])
+        with self._precision():
+            v = self.value(batch.obs)
+        loss_v = expectile_loss(q_data - v, cfg.expectile)
+        _step(self.value_opt, loss_v)
+
+        # Actor step (eq. 7): advantage-weighted BC, advantages from the updated V.
+        with torch.no_grad(), self._precision():
+            adv = q_data - self.value(batch.obs)
+        weights = iql_advantage_weights(adv, cfg.beta, cfg.max_weight)
+        for group in self.actor_opt.param_groups:
+            group["lr"] = lr
+        with self._precision():
+            log_prob = self.actor.log_prob(batch.obs, batch.action)
+        loss_a = awr_actor_loss(log_prob, weights)
+        _step(self.actor_opt, loss_a)
+
+        # Q step (eq. 6): bootstrap the updated V at s'.
+        with torch.no_grad(), self._precision():
+            next_v = self.value(batch.next_obs)
+        target = iql_q_target(batch.reward, batch.done, next_v, cfg.gamma)
+        with self._precision():
+            q = self.critic(batch.obs, batch.action)
+        loss_q = 2.0 * critic_loss(q, target)  # = mse(Q1, y) + mse(Q2, y), the original's
+        _step(self.critic_opt, loss_q)
+
+        # Target critic (eq. 14), every step.
+        soft_update(target=self._critic_target_params, source=self._critic_params, tau=cfg.tau)
+
+        with torch.no_grad(), self._precision():
+            mean, log_std = self.actor.distribution(batch.obs)
+        return {
+            "critic_loss": loss_q.detach(),
+            "q_mean": q.detach().mean((-2, -1)),
+            "actor_loss": loss_a.detach(),
+            "value_loss": loss_v.detach(),
+            "v_mean": v.detach().mean(-1),
+            "adv_mean": adv.mean(-1),
+            "awr_weight_mean": weights.mean(-1),
+            "awr_weight_clipped": (weights >= cfg.max_weight).to(weights.dtype).mean(-1),
+            "actor_lr": torch.full((self.k,), lr, device=self.device),
+            "policy_log_std": log_std.mean((-2, -1)),
+            "bc_mse": (mean - batch.action).pow(2).mean((-2, -1)),
+            "actor_updated": torch.ones(self.k, device=self.device),
+        }
+
+    @torch.no_grad()
+    def act(self, obs: Tensor, deterministic: bool = True) -> Tensor:
+        """``(K, N, obs_dim) -> (K, N, A)``: the policy's mean if ``deterministic`` (evaluation),
+        else a sample from each agent's generator; clipped to the action box."""
+        with self._precision():
+            return self.actor(obs, generator=self.generators, deterministic=deterministic)
+
+
+class BCQAgent(Agent):
+    r"""Batch-Constrained deep Q-learning (Fujimoto, Meger & Precup 2019) for continuous control, as
+    sfujim/BCQ's ``continuous_BCQ/BCQ.py``, ``K`` at a time.
+
+    Networks, initialised from the agent's generator in this order: the perturbation actor
+    :math:`\xi_\phi` (``PerturbationActor``, ``bcq_hidden1``-``bcq_hidden2`` ReLU on
+    ``concat(s, a)``), the twin critic (same sizes), the conditional VAE :math:`G_\omega`
+    (``ConditionalVAE``, ``vae_hidden`` x 2, latent ``vae_latent`` or ``2 |A|``); targets of the
+    actor and critic are copies. All noise of ``update`` comes from the agent's generator.
+
+    One ``update``, every network on every step, in the original's order:
+
+    1. ``steps += 1``;
+    2. VAE step: :math:`(\tilde a, \mu, \log\sigma) = G_\omega(s, a)`, loss
+       ``vae_loss(ã, a, μ, log σ, vae_kl_weight)``, Adam ``vae_lr``;
+    3. critic step: every next state repeated ``bcq_n_target`` times, actions
+       :math:`a_j = \xi_{\phi'}(s', G_\omega(s'))` from the just-updated VAE and the target actor,
+       :math:`y = ` ``bcq_target(r, d, Q'_1, Q'_2, bcq_lambda)`` (soft clipped double Q, max over
+       the samples), loss ``mse(Q1, y) + mse(Q2, y)`` (``2 * critic_loss``), Adam ``critic_lr``;
+    4. actor step: loss :math:`-\mathrm{mean}\, Q_1(s, \xi_\phi(s, \tilde a))` with
+       :math:`\tilde a \sim G_\omega(s)` fresh samples, the just-updated critic frozen, Adam
+       ``actor_lr``;
+    5. soft updates (eq. 14) of the critic and actor targets with ``tau``.
+
+    Action selection (``act``): ``bcq_n_act`` VAE samples per state, perturbed, the argmax of
+    :math:`Q_1` (``select_by_q``). Its noise comes from a second per-agent generator
+    (``act_generators``, seeded from ``SeedSequence([seed, 2])``), so that evaluating a policy
+    never shifts the training noise; both are saved by ``state_dict``.
+
+    Metrics (``BCQ_METRICS``, each ``(K,)``): ``critic_loss``, ``q_mean`` (both heads at the
+    data), ``actor_loss``, ``q_pi_mean`` (:math:`Q_1` at the perturbed actions, i.e.
+    ``-actor_loss``), ``perturbation_abs_mean`` (mean :math:`|\xi_\phi(s, \tilde a) - \tilde a|`),
+    ``vae_loss``, ``vae_recon`` (its MSE), ``vae_kl`` (its ``vae_kl``, before the 0.5),
+    ``target_mean`` (mean :math:`y`), ``actor_updated`` (1.0). ``diagnostics`` is accepted and
+    ignored, as for IQL.
+    """
+
+    def __init__(self, config: Config, obs_dim: int, act_dim: int, seeds: Sequence[int], device, rho, max_action):
+        super().__init__(config, obs_dim, act_dim, seeds, device, rho, max_action)
+        hidden = (config.bcq_hidden1, config.bcq_hidden2)
+        self.latent_dim = config.vae_latent if config.vae_latent is not None else 2 * act_dim
+        self.actor = PerturbationActor(self.generators, obs_dim, act_dim, hidden, self.max_action, config.bcq_phi)
+        self.critic = TwinCritic(self.generators, obs_dim, act_dim, hidden)
+        self.vae = ConditionalVAE(self.generators, obs_dim, act_dim, self.latent_dim,
+                                  (config.vae_hidden, config.vae_hidden), self.max_action)
+        self.actor_target = _target_copy(self.actor)
+        self.critic_target = _target_copy(self.critic)
+        self.actor_opt = _adam(self.actor.parameters(), config.actor_lr)
+        self.critic_opt = _adam(self.critic.parameters(), config.critic_lr)
+        self.vae_opt = _adam(self.vae.parameters(), config.vae_lr)
+        self._actor_params = list(self.actor.parameters())
+        self._critic_params = list(self.critic.parameters())
+        self._actor_target_params = list(self.actor_target.parameters())
+        self._critic_target_params = list(self.critic_target.parameters())
+        self.act_generators = make_generators([_baseline_seed(s, 2) for s in seeds], self.device)
+        self._actor_metrics = {}
+
+    def _modules(self):
+        return {"actor": self.actor, "critic": self.critic, "vae": self.vae, "actor_target": self.actor_target,
+                "critic_target": self.critic_target, "actor_opt": self.actor_opt, "critic_opt": self.critic_opt,
+                "vae_opt": self.vae_opt}
+
+    def state_dict(self) -> dict:
+        d = super().state_dict()
+        # One row per agent, so that split_state / merge_states slice it like any stacked tensor.
+        d["act_generators"] = torch.stack([g.get_state() for g in self.act_generators])
+        return d
+
+    def load_state_dict(self, d: dict) -> None:
+        super().load_state_dict(d)
+        for g, state in zip(self.act_generators, d["act_generators"], strict=True):
+            g.set_state(state.cpu().clone())
+
+    def _perturbed_samples(self, obs: Tensor, n: int, generators, actor: PerturbationActor) -> tuple[Tensor, Tensor]:
+        """``n`` perturbed VAE samples per state: ``(obs repeated (K, B n, obs_dim), actions
+        (K, B n, A))``, the ``n`` copies of each state consecutive (``repeat_interleave``)."""
+        rep = torch.repeat_interleave(obs, n, dim=1)
+        return rep, actor(rep, self.vae.decode(rep, generator=generators))
+
+    def update(self, batch: Batch, diagnostics: bool = False) -> dict[str, Tensor]:
+        """One BCQ iteration; see the class docstring. Returns ``BCQ_METRICS``."""
+        self._check_batch(batch)
+        cfg = self.config
+        self.steps += 1
+        k, b = batch.reward.shape
+
+        # VAE step: reconstruction + 0.5 KL.
+        with self._precision():
+            recon, mean, log_std = self.vae(batch.obs, batch.action, generator=self.generators)
+        loss_vae = vae_loss(recon, batch.action, mean, log_std, cfg.vae_kl_weight)
+        _step(self.vae_opt, loss_vae)
+
+        # Critic step: soft clipped double Q over bcq_n_target perturbed samples of the updated VAE.
+        n = cfg.bcq_n_target
+        with torch.no_grad(), self._precision():
+            next_rep, next_action = self._perturbed_samples(batch.next_obs, n, self.generators, self.actor_target)
+            q_next = self.critic_target(next_rep, next_action).view(k, 2, b, n)
+        target = bcq_target(batch.reward, batch.done, q_next[:, 0], q_next[:, 1], cfg.bcq_lambda, cfg.gamma)
+        with self._precision():
+            q = self.critic(batch.obs, batch.action)
+        loss_c = 2.0 * critic_loss(q, target)  # = mse(Q1, y) + mse(Q2, y), the original's
+        _step(self.critic_opt, loss_c)
+
+        # Actor step: the perturbation maximising Q1 of the updated critic at fresh VAE samples.
+        with torch.no_grad(), self._precision():
+            sampled = self.vae.decode(batch.obs, generator=self.generators)
+        with _frozen(self._critic_params), self._precision():
+            perturbed = self.actor(batch.obs, sampled)
+            q_pi = first_head(self.critic, batch.obs, perturbed)
+        loss_a = -q_pi.mean(-1)
+        _step(self.actor_opt, loss_a)
+
+        # Both targets (eq. 14), every step.
+        soft_update(target=self._critic_target_params, source=self._critic_params, tau=cfg.tau)
+        soft_update(target=self._actor_target_params, source=self._actor_params, tau=cfg.tau)
+
+        return {
+            "critic_loss": loss_c.detach(),
+            "q_mean": q.detach().mean((-2, -1)),
+            "actor_loss": loss_a.detach(),
+            "vae_loss": loss_vae.detach(),
+            "vae_recon": (recon.detach() - batch.action).pow(2).mean((-2, -1)),
+            "vae_kl": vae_kl(mean.detach(), log_std.detach()),
+            "target_mean": target.mean(-1),
+            "q_pi_mean": q_pi.detach().mean(-1),
+            "perturbation_abs_mean": (perturbed.detach() - sampled).abs().mean((-2, -1)),
+            "actor_updated": torch.ones(self.k, device=self.device),
+        }
+
+    @torch.no_grad()
+    def act(self, obs: Tensor, deterministic: bool = True) -> Tensor:
+        """``(K, N, obs_dim) -> (K, N, A)``: BCQ's action selection, the argmax of :math:`Q_1`
+        over ``bcq_n_act`` perturbed VAE samples per state, drawn from ``act_generators``.
+
+        BCQ has one policy, which samples; ``deterministic=False`` is not defined (as TD3-BC's)."""
+        if not deterministic:
+            raise ValueError("BCQ's policy is its argmax over VAE samples: act(obs, deterministic=False) is not defined")
+        k, n_states, _ = obs.shape
+        n = self.config.bcq_n_act
+        with self._precision():
+            rep, candidates = self._perturbed_samples(obs, n, self.act_generators, self.actor)
+            q1 = first_head(self.critic, rep, candidates)
+        return select_by_q(candidates.view(k, n_states, n, -1), q1.view(k, n_states, n))
+
+
+#: The agent class of each ``Config.algo``.
+AGENTS: dict[str, type[Agent]] = {
+    "td3_bc": TD3BCAgent,
+    "sac_bc": SACBCAgent,
+    "znsac_bc": SACBCAgent,
+    "sac": SACBCAgent,
+    "iql": IQLAgent,
+    "bcq": BCQAgent,
+}
+
+
 def make_agent(config: Config, obs_dim: int, act_dim: int, seeds: Sequence[int], device: str | torch.device = "cpu",
                rho: float | Sequence[float] | None = None, max_action: float = 1.0) -> Agent:
     """``K = len(seeds)`` independent agents of ``config.algo``, stacked.
@@ -617,8 +935,7 @@ def make_agent(config: Config, obs_dim: int, act_dim: int, seeds: Sequence[int],
     if not all(math.isfinite(r) and r >= 0 for r in rho_values):
         raise ConfigError(f"rho: must be finite numbers >= 0, got {rho_values}")
     rho_t = torch.tensor(rho_values, dtype=torch.float32, device=device)
-    cls = SACBCAgent if config.is_stochastic else TD3BCAgent
-    return cls(config, obs_dim, act_dim, seeds, device, rho_t, max_action)
+    return AGENTS[config.algo](config, obs_dim, act_dim, seeds, device, rho_t, max_action)
 
 
 # --------------------------------------------------------------------------- one agent's share of a stack
