@@ -49,9 +49,8 @@ DEFAULT_RUNS = "runs/notebooks"
 PAPER_TABLE1_CSV = REPO / "data" / "paper_table1.csv"
 
 ALGOS = ("td3_bc", "sac_bc", "znsac_bc")
-ALGO_LABELS = {"td3_bc": "TD3-BC", "sac_bc": "SAC-BC", "znsac_bc": "ZNSAC-BC", "sac": "SAC"}
-#: The normalization each algorithm is defined with (config's "auto" value).
-ALGO_NORMALIZATION = {"td3_bc": "mean_abs", "sac_bc": "mean_abs", "znsac_bc": "zscore"}
+ALGO_LABELS = {"td3_bc": "TD3-BC", "sac_bc": "SAC-BC", "znsac_bc": "ZNSAC-BC", "sac": "SAC", "iql": "IQL",
+               "bcq": "BCQ"}
 NORM_LABELS = {"mean_abs": "fixed λ = ρ/mean|Q| (eqs 2, 7)", "zscore": "z-score (eq 8)", "none": "λ = ρ"}
 NORM_SHORT = {"mean_abs": "mean-abs λ", "zscore": "z-score", "none": "λ = ρ"}
 #: Table 1's order of rows (environments) and columns (datasets).
@@ -61,7 +60,7 @@ ENV_LABELS = {"ant": "Ant", "halfcheetah": "HalfCheetah", "hopper": "Hopper", "w
 KIND_LABELS = {"expert": "Expert", "medium-expert": "Medium Expert", "medium-replay": "Medium Replay",
                "medium": "Medium", "random": "Random"}
 #: One colour per algorithm, fixed across every figure of the book.
-ALGO_COLORS = {"td3_bc": "#1f77b4", "sac_bc": "#ff7f0e", "znsac_bc": "#2ca02c"}
+ALGO_COLORS = {"td3_bc": "#1f77b4", "sac_bc": "#ff7f0e", "znsac_bc": "#2ca02c", "iql": "#9467bd", "bcq": "#8c564b"}
 
 SMOKE_LABEL = "smoke run, not study results"
 #: The dataset of every smoke set (a small one, under _build/smoke/<preset>/datasets/).
@@ -107,11 +106,28 @@ def canonical_algo(algo: str, q_normalization: str | None = None) -> str:
     return algo
 
 
+def default_normalization(algo: str) -> str:
+    """The normalization of the RL term ``algo`` is defined with (its config's "auto" value)."""
+    return Config(algo=algo).q_normalization
+
+
+def algo_variant(algo: str) -> tuple[str, str]:
+    """``(algo, its own normalization)``: the algorithm as the paper defines it."""
+    return algo, default_normalization(algo)
+
+
+def offline_algos() -> list[str]:
+    """Every offline algorithm of the library (``znsac.config.ALGOS`` less online ``sac``)."""
+    from znsac.config import ALGOS as ALL
+
+    return [a for a in ALL if a != "sac"]
+
+
 def variant_label(algo: str, q_normalization: str) -> str:
     """``TD3-BC``, ``TD3-BC + z-score``, ``SAC-BC``, ``ZNSAC-BC``, ``SAC-BC + λ = ρ``, ..."""
     algo = canonical_algo(algo, q_normalization)
     label = ALGO_LABELS.get(algo, algo)
-    if ALGO_NORMALIZATION.get(algo) == q_normalization:
+    if default_normalization(algo) == q_normalization:
         return label
     return f"{label} + {NORM_SHORT.get(q_normalization, q_normalization)}"
 
@@ -164,8 +180,8 @@ class SmokePreset:
 #: The smoke sets: ``book`` for ``make book`` when no study records exist, ``tiny`` for the tests.
 SMOKE_PRESETS: dict[str, SmokePreset] = {
     # What `make book` makes when data/results holds no study runs (a few minutes on 2 cores).
-    "book": SmokePreset("book", dataset_size=20_000, steps=1_000, eval_every=250, eval_episodes=3,
-                        seeds=(0, 1), final_evals=2, log_every=50, diagnostics_every=100),
+    "book": SmokePreset("book", dataset_size=20_000, steps=600, eval_every=150, eval_episodes=3,
+                        seeds=(0, 1), final_evals=2, log_every=30, diagnostics_every=60),
     # What the notebook tests run (seconds per notebook).
     "tiny": SmokePreset("tiny", dataset_size=5_000, steps=200, eval_every=100, eval_episodes=2,
                         seeds=(0, 1), final_evals=1, log_every=20, diagnostics_every=50, batch_size=64),
@@ -435,7 +451,8 @@ def get_runs(variants: Sequence[tuple[str, str]], *, dataset: str | None, rhos: 
              seeds: int | Sequence[int] = 5, steps: int | None = None, eval_every: int = 5_000,
              eval_episodes: int = 10, final_evals: int = 10, diagnostics_every: int = 5_000,
              results_dir: str = DEFAULT_RESULTS, runs_dir: str = DEFAULT_RUNS, smoke: bool | str = "auto",
-             preset: str | None = None, any_rho: bool = False, threads: int = 1) -> Runs:
+             preset: str | None = None, any_rho: bool = False, threads: int = 1,
+             smoke_variants: Sequence[tuple[str, str]] | None = None) -> Runs:
     """The runs of ``variants`` (``(algo, q_normalization)`` pairs) on ``dataset`` at each rho.
 
     - ``steps`` None and ``smoke`` not True: the finished runs under ``results_dir`` (any seeds,
@@ -446,7 +463,8 @@ def get_runs(variants: Sequence[tuple[str, str]], *, dataset: str | None, rhos: 
       ``runs_dir``, the missing ones trained into ``runs_dir``.
 
     ``dataset`` None means any dataset (Table 1, Figure 2); the smoke set then uses its own.
-    ``any_rho`` reads study runs at any rho (the smoke set still uses ``rhos``). ``threads``: torch
+    ``any_rho`` reads study runs at any rho (the smoke set still uses ``rhos``). ``smoke_variants``:
+    the variants of the smoke set, if not all of ``variants``. ``threads``: torch
     threads of the runs trained for a ``steps`` budget (0: torch's default); smoke runs use one.
     """
     variants = [(canonical_algo(a, n), n) for a, n in variants]
@@ -468,7 +486,8 @@ def get_runs(variants: Sequence[tuple[str, str]], *, dataset: str | None, rhos: 
         protocol = dict(steps=p.steps, eval_every=p.eval_every, eval_episodes=p.eval_episodes,
                         final_evals=p.final_evals, log_every=p.log_every, diagnostics_every=p.diagnostics_every,
                         batch_size=p.batch_size, checkpoint_every=0, threads=1)
-        configs = [make_config(a, n, ds, r, s, **protocol) for a, n in variants for r in rhos for s in p.seeds]
+        sv = [(canonical_algo(a, n), n) for a, n in (smoke_variants or variants)]
+        configs = [make_config(a, n, ds, r, s, **protocol) for a, n in sv for r in rhos for s in p.seeds]
         notes = []
         if dataset is not None and canonical_dataset(dataset) != canonical_dataset(ds):
             notes.append(f"The dataset asked for, {canonical_dataset(dataset)}, is replaced by the smoke dataset.")
@@ -555,9 +574,18 @@ def learning_curves(evals: pd.DataFrame, ax=None, hue: str = "variant", palette=
     return ax
 
 
+def styled(df: pd.DataFrame, precision: int = 3, index: bool = False, formatter=None):
+    """A DataFrame as the book shows it: fixed precision, an en dash for NaN, padded cells."""
+    st = df.style.format(formatter, precision=precision, na_rep="–")
+    if not index:
+        st = st.hide(axis="index")
+    return st.set_table_styles([{"selector": "th, td", "props": "padding: 3px 10px; text-align: right;"},
+                                {"selector": "th", "props": "border-bottom: 1px solid #999;"}])
+
+
 def algo_palette(algos: Iterable[str]) -> dict[str, str]:
     """Label -> colour, the same colour for an algorithm on every figure."""
-    return {ALGO_LABELS[a]: ALGO_COLORS[a] for a in algos if a in ALGO_COLORS}
+    return {ALGO_LABELS.get(a, a): ALGO_COLORS[a] for a in algos if a in ALGO_COLORS}
 
 
 # --------------------------------------------------------------------------- the datasets' manifest
