@@ -107,8 +107,7 @@ def test_papermill_with_a_budget_trains_only_what_is_missing(tmp_path):
     found = results.find_runs(tmp_path / "runs")
     assert len(found) == 2  # SAC-BC and ZNSAC-BC, one seed
     assert {json.loads((p / "config.json").read_text())["config"]["rho"] for p in found} == {5.0}
-    text = out.read_text()
-    assert "training 1 run(s)" in text
+    assert "training 1 run(s)" in json.dumps([c.outputs for c in nbformat.read(out, 4).cells if c.cell_type == "code"])
     papermill.execute_notebook(str(REPO / "notebooks" / "ablation.ipynb"), str(out), parameters=params,
                                kernel_name="python3", progress_bar=False, cwd=str(REPO))
     assert "training" not in "".join(o.get("text", "") for c in nbformat.read(out, 4).cells
@@ -215,3 +214,25 @@ def test_manifest_tables(tmp_path):
     assert datasets.loc[0, "kind"] == "random" and datasets.loc[0, "samples"] == 10
     assert tasks.loc[0, "our expert return (sampled)"] == 3000.0
     assert tasks.loc[0, "D4RL expert (REF_MAX)"] == pytest.approx(3234.3)
+
+
+@pytest.mark.slow
+def test_notebooks_read_records_when_there_are_some(tmp_path):
+    """Given a results directory with finished runs (here the tiny smoke set's), the notebooks read
+    them as study results: no smoke banner, nothing trained, Table 1's CSV where it is told."""
+    records = book.smoke_dir(book.smoke_preset("tiny")) / "runs"
+    book.get_runs([book.algo_variant(a) for a in ("td3_bc", "sac_bc", "znsac_bc")], dataset=None, rhos=[2.5],
+                  preset="tiny")  # make sure they exist
+    csv_path = tmp_path / "table1.csv"
+    for name, params in (("table1", {"table_csv": str(csv_path)}), ("figure2", {}),
+                         ("ablation", {"dataset": "hopper-random", "algos": ["sac_bc"]})):
+        out = tmp_path / f"{name}.ipynb"
+        papermill.execute_notebook(str(REPO / "notebooks" / f"{name}.ipynb"), str(out),
+                                   parameters={"results_dir": str(records), **params}, kernel_name="python3",
+                                   progress_bar=False, cwd=str(REPO))
+        outputs = json.dumps([c.outputs for c in nbformat.read(out, 4).cells if c.cell_type == "code"])
+        assert "Study results" in outputs and "Smoke run, not study results" not in outputs, name
+        assert "run(s) of" not in outputs, name  # nothing trained
+    written = pd.read_csv(csv_path)
+    assert set(written["algo"]) == {"td3_bc", "sac_bc", "znsac_bc"}
+    assert (written["dataset"] == "znsac-hopper-random-v5").all()
