@@ -147,3 +147,26 @@ def test_batch_larger_than_dataset(hopper_random, tmp_path):
 def test_run_name_is_unique_per_variant():
     a = Config(algo="sac_bc", q_normalization="zscore")
     assert run_name(a) != run_name(a.replace(q_normalization="mean_abs")) != run_name(a.replace(seed=1))
+
+
+def test_iql_rewards_scaled_by_return_range(hopper_random):
+    from znsac import data
+    from znsac.equations import iql_reward_scale, trajectory_returns
+    from znsac.train import load_training_data
+
+    iql = load_training_data(small_config(hopper_random, algo="iql"))
+    plain = load_training_data(small_config(hopper_random, algo="td3_bc"))
+    tr = data.to_transitions(data.load_d4rl(hopper_random))
+    expected = float(iql_reward_scale(trajectory_returns(*(torch.as_tensor(x) for x in (
+        tr.rewards, tr.dones, tr.observations, tr.next_observations)))))
+    assert plain.provenance["reward_scale"] == 1.0 and iql.provenance["reward_scale"] == expected != 1.0
+    torch.testing.assert_close(iql.reward, plain.reward * expected)
+
+
+def test_record_from_before_a_new_field_is_the_same_run():
+    from znsac.train import same_run
+
+    now = Config(algo="sac_bc").to_dict()
+    old = {k: v for k, v in now.items() if k not in ("expectile", "vae_lr")}  # written before these existed
+    assert same_run(old, now)
+    assert not same_run({**old, "rho": 1.0}, now)

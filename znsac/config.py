@@ -285,6 +285,13 @@ class Config:
             raise ConfigError(f"unknown parameter(s): {', '.join(unknown)}; known: {', '.join(sorted(known))}")
         return cls(**d)
 
+    @classmethod
+    def canonical(cls, d: dict[str, Any]) -> dict[str, Any]:
+        """A stored config dict as the current code reads it: fields added since it was written
+        take their defaults, so that a record made before a new field existed compares equal to
+        the same config made now."""
+        return cls.from_dict(d).to_dict()
+
     def replace(self, **changes) -> "Config":
         """A copy with ``changes``; ``auto`` fields are re-resolved when ``algo`` changes."""
         d = self.to_dict()

@@ -398,6 +398,8 @@ def train_behaviour(
     run_path = out / RUN_FILE
     if run_path.is_file():
         old = json.loads(run_path.read_text())
+        if isinstance(old.get("config"), dict):
+            old["config"] = Config.canonical(old["config"])  # fields added since take their defaults
         differs = [k for k in run if k != "generator_version" and old.get(k) != run[k]]
         if differs:
             raise ConfigError(f"out_dir: {out} holds a different run ({', '.join(differs)} differ); "

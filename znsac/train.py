@@ -24,7 +24,7 @@ import torch
 
 from znsac import results
 from znsac.config import Config
-from znsac.equations import normalize_states, state_stats
+from znsac.equations import iql_reward_scale, normalize_states, state_stats, trajectory_returns
 from znsac.errors import ConfigError, DataError, RunError
 
 #: Config fields that may differ between runs trained together in one process.
@@ -138,6 +138,12 @@ def load_training_data(config: Config, device: torch.device | str = "cpu") -> Tr
     def tensor(x):
         return torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32, device=device)
 
+    reward_scale = 1.0
+    if config.reward_normalization == "return_range":  # IQL's locomotion reward scaling
+        returns = trajectory_returns(*(torch.as_tensor(x) for x in
+                                       (tr.rewards, tr.dones, tr.observations, tr.next_observations)))
+        reward_scale = float(iql_reward_scale(returns))
+
     obs, next_obs = tensor(tr.observations), tensor(tr.next_observations)
     if config.normalize_states:
         mean, std = state_stats(obs)
@@ -154,10 +160,11 @@ def load_training_data(config: Config, device: torch.device | str = "cpu") -> Tr
         "source": getattr(_parse_or_none(path.name) or _parse_or_none(config.dataset), "source", "file"),
         "metadata": {k: (v if isinstance(v, (str, int, float, bool)) else str(v)) for k, v in raw.metadata.items()},
         "notes": list(raw.notes),
+        "reward_scale": reward_scale,
     }
     return TrainingData(
         name=config.dataset, env=env, env_id=data.TASKS[env].gym_id, env_kwargs=env_kwargs,
-        obs=obs, action=tensor(tr.actions), reward=tensor(tr.rewards), next_obs=next_obs,
+        obs=obs, action=tensor(tr.actions), reward=tensor(tr.rewards) * reward_scale, next_obs=next_obs,
         done=tensor(tr.dones), mean=mean, std=std, eps=eps, provenance=provenance)
 
 
@@ -244,8 +251,9 @@ class _Run:
         if cfg_path.exists():
             rec = results.read_run(self.out)
             if not same_run(rec.config, self.config.to_dict()):
+                stored = Config.canonical(rec.config)
                 diff = sorted(k for k in self.config.to_dict()
-                              if k not in RUNTIME_FIELDS and rec.config.get(k) != getattr(self.config, k))
+                              if k not in RUNTIME_FIELDS and stored.get(k) != getattr(self.config, k))
                 raise RunError(f"{self.out}: holds a run of another config (differs in {', '.join(diff)}); "
                                f"refusing to overwrite it, choose another --out")
             if rec.done is not None:
@@ -302,7 +310,9 @@ def _frame(rows):
 
 
 def same_run(a: dict, b: dict) -> bool:
-    """Whether two config dicts describe the same run (runtime-only fields aside)."""
+    """Whether two config dicts describe the same run (runtime-only fields aside; fields added to
+    Config since either was stored take their defaults)."""
+    a, b = Config.canonical(a), Config.canonical(b)
     keys = (set(a) | set(b)) - set(RUNTIME_FIELDS)
     return all(a.get(k) == b.get(k) for k in keys)
 
