@@ -187,7 +187,7 @@ def test_study_runs_are_read_and_the_largest_budget_kept(tmp_path):
     assert runs.source == "study" and len(runs.records) == 2
     t = results.table1(runs.evals(), group=("variant", "dataset_name"))
     assert t["mean"].tolist() == [(2.5 + 4.5) / 2] and t["dataset_name"].tolist() == ["znsac-hopper-medium-v5"]
-    assert "Study results" in book.banner_html(runs)
+    assert "Committed run records" in book.banner_html(runs)
     with pytest.raises(Exception, match="no finished runs"):
         book.get_runs([("znsac_bc", "zscore")], dataset="hopper-medium", rhos=[2.5], results_dir=str(tmp_path),
                       smoke=False)
@@ -231,7 +231,7 @@ def test_notebooks_read_records_when_there_are_some(tmp_path):
                                    parameters={"results_dir": str(records), **params}, kernel_name="python3",
                                    progress_bar=False, cwd=str(REPO))
         outputs = json.dumps([c.outputs for c in nbformat.read(out, 4).cells if c.cell_type == "code"])
-        assert "Study results" in outputs and "Smoke run, not study results" not in outputs, name
+        assert "Committed run records" in outputs and "Smoke run, not study results" not in outputs, name
         assert "run(s) of" not in outputs, name  # nothing trained
     written = pd.read_csv(csv_path)
     assert set(written["algo"]) == {"td3_bc", "sac_bc", "znsac_bc"}

@@ -420,7 +420,8 @@ def banner_html(runs: Runs) -> str:
         if runs.source == "study":
             body += (" Our datasets (<code>znsac-*-v5</code>) are made on Gymnasium MuJoCo v5 by this project; "
                      "numbers on them are not D4RL numbers.")
-        kind, title = "note", ("Study results" if runs.source == "study" else "Runs for the parameters given")
+        kind = "note"
+        title = "Committed run records" if runs.source == "study" else "Runs for the parameters given"
     for note in runs.notes:
         body += f"<br>{html.escape(note)}"
     return (f'<div class="admonition {kind}"><p class="admonition-title">{title}</p>'
