@@ -1,0 +1,269 @@
+"""Sweeps: grids and budgets, grouping, status, failures, and a smoke grid killed mid-way and resumed
+on the local backend and on a local 2-CPU Ray instance, with nothing lost or run twice."""
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from znsac import results, sweep
+from znsac.cli import main
+from znsac.config import Config
+from znsac.errors import ConfigError
+
+#: The smoke grid of the tests: 2 datasets x 2 algorithms x 2 seeds, small networks.
+SMOKE = ["table1", "--budget", "smoke", "--datasets", "hopper-random,walker2d-random", "--algos", "td3_bc,sac_bc",
+         "--set", "hidden=32", "--set", "batch_size=64", "--workers", "2"]
+N_SMOKE = 8
+
+
+@pytest.fixture(scope="module")
+def data_dir(hopper_random, tmp_path_factory):
+    """hopper-random (the shared fixture) and a 3,000-sample walker2d-random under their standard names."""
+    from znsac import generate
+
+    d = tmp_path_factory.mktemp("sweep_data")
+    (d / hopper_random.name).symlink_to(hopper_random)
+    generate.make_dataset("walker2d-random", out_dir=d, size=3000, progress=False, manifest=d / "manifest.json")
+    return d
+
+
+def sweep_cli(*args, **popen):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([sys.executable, "-m", "znsac.cli", "sweep", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True, **popen)
+
+
+def run_dirs(root: Path) -> list[Path]:
+    return sorted(p.parent for p in root.rglob(results.CONFIG_FILE))
+
+
+# --------------------------------------------------------------------------- budgets and grids
+
+
+def test_full_budget_is_the_papers_protocol():
+    full, reduced, smoke = sweep.BUDGETS["full"], sweep.BUDGETS["reduced"], sweep.BUDGETS["smoke"]
+    paper = Config(algo="td3_bc")
+    assert (full.steps, full.eval_every, full.eval_episodes, full.final_evals) == (1_000_000, 5_000, 10, 10)
+    assert {k: getattr(paper, k) for k in full.config_fields()} == full.config_fields()
+    assert full.seeds == (0, 1, 2, 3, 4)
+    assert (reduced.steps, reduced.eval_every, reduced.eval_episodes, reduced.final_evals, reduced.seeds) == (
+        100_000, 5_000, 10, 10, (0, 1, 2))
+    assert smoke.steps < 1000 and smoke.eval_every < smoke.steps and len(smoke.seeds) == 2
+
+
+def test_grid_sizes_and_run_directories(tmp_path):
+    algos = sweep.offline_algos()
+    assert "sac" not in algos and {"td3_bc", "sac_bc", "znsac_bc"} <= set(algos)
+    t1 = sweep.expand("table1", "full", tmp_path)
+    assert len(t1) == len(algos) * 20 * 5
+    assert len({r.out for r in t1}) == len(t1)
+    assert all(r.out.parent == tmp_path.resolve() / "table1" / "full" for r in t1)
+    assert all(r.config.threads == 1 and r.config.steps == 1_000_000 for r in t1)
+    zn = [r for r in t1 if r.config.algo == "znsac_bc"]
+    assert {r.config.q_normalization for r in zn} == {"zscore"}  # each algorithm's own settings
+    ab = sweep.expand("ablation", "reduced", tmp_path)
+    assert len(ab) == 2 * 4 * 2 * len(sweep.ABLATION_RHOS) * 3
+    assert {(r.config.algo, r.config.q_normalization) for r in ab} == {
+        (a, q) for a in ("td3_bc", "sac_bc") for q in ("mean_abs", "zscore")}
+    assert {r.config.rho for r in ab} == set(sweep.ABLATION_RHOS)
+    rs = sweep.expand("rho_sweep", "smoke", tmp_path)
+    assert len(rs) == 4 * 2 * len(sweep.RHO_SWEEP_RHOS) * 2 and {r.config.algo for r in rs} == {"sac_bc"}
+
+
+def test_narrowing_from_the_command_line(tmp_path, data_dir):
+    runs = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-*", algos="td3_bc,sac_bc", seeds="0-1")
+    assert {r.dataset for r in runs} == {f"hopper-{k}" for k in ("random", "medium", "medium-replay",
+                                                                  "medium-expert", "expert")}
+    assert len(runs) == 5 * 2 * 2 and {r.config.seed for r in runs} == {0, 1}
+    d4rl = sweep.expand("table1", "smoke", tmp_path, datasets=["hopper-medium-v2"], algos=["td3_bc"], seeds=[3])
+    assert [r.name for r in d4rl] == ["td3_bc__hopper-medium-v2__mean_abs__rho2.5__seed3"]
+    # --data-dir: the config reads the file, the run directory keeps the dataset's name
+    (r,) = sweep.expand("table1", "smoke", tmp_path, datasets="walker2d-random", algos="sac_bc", seeds="0",
+                        data_dir=data_dir, overrides={"hidden": 32})
+    assert Path(r.config.dataset) == data_dir.resolve() / "znsac_walker2d_random-v5.hdf5"
+    assert r.name == "sac_bc__walker2d-random__mean_abs__rho2.5__seed0" and r.config.hidden == 32
+    with pytest.raises(ConfigError, match="algos: iqn not in grid ablation"):
+        sweep.expand("ablation", "smoke", tmp_path, algos="iqn")
+    with pytest.raises(ConfigError, match="matches none"):
+        sweep.expand("ablation", "smoke", tmp_path, datasets="hopper-exp*")
+    with pytest.raises(ConfigError, match="grid's own axes"):
+        sweep.expand("ablation", "smoke", tmp_path, overrides={"rho": 1.0})
+    with pytest.raises(ConfigError, match="unknown grid"):
+        sweep.expand("table2", "smoke", tmp_path)
+    with pytest.raises(ConfigError, match="seeds"):
+        sweep.parse_seeds("0,x")
+    assert sweep.parse_seeds("0-2,7") == (0, 1, 2, 7)
+
+
+def test_grouping_stacks_one_task_and_balances_workers(tmp_path):
+    runs = sweep.expand("table1", "full", tmp_path, algos="td3_bc,sac_bc")
+    groups = sweep.group_runs(runs, group_size=8, workers=2)
+    assert sorted(r.name for g in groups for r in g.runs) == sorted(r.name for r in runs)
+    for g in groups:
+        assert len(g.runs) <= 8 and len({(r.task, r.config.algo) for r in g.runs}) == 1
+    # 5 datasets x 5 seeds = 25 runs of one (algo, task): 4 groups of 6-7
+    assert sorted(len(g.runs) for g in groups if g.runs[0].config.algo == "td3_bc"
+                  and g.runs[0].task == "hopper") == [6, 6, 6, 7]
+    one = [r for r in runs if r.task == "hopper" and r.config.algo == "td3_bc"][:4]
+    assert [len(g.runs) for g in sweep.group_runs(one, 8, workers=2)] == [2, 2]  # every worker gets one
+    split = sweep.group_runs(one, 8, workers=1, start_steps={one[0].name: 5000})
+    assert sorted(len(g.runs) for g in split) == [1, 3]  # runs resuming from another step train apart
+    assert sweep.group_memory_bytes(split[0]) >= sweep.BASE_MEMORY
+
+
+def test_list_shows_grids_budgets_and_compute(capsys):
+    assert main(["sweep", "--list"]) == 0
+    out = capsys.readouterr().out
+    for name in ("table1", "ablation", "rho_sweep", "smoke", "reduced", "full", "CPU-hours"):
+        assert name in out
+    n_full = len(sweep.offline_algos()) * 100
+    assert f"{n_full} runs x 1,000,000 steps (5 seeds)" in out
+    table = sweep.grid_table()
+    row = table[(table.grid == "table1") & (table.budget == "full")].iloc[0]
+    expected = sum(sweep.DEFAULT_CORE_S_PER_STEP[a] for a in sweep.offline_algos()) * 100 * 1e6 / 3600
+    assert row["CPU-hours"] == pytest.approx(expected)
+
+
+def test_status_of_states_and_compute_left(tmp_path):
+    runs = sweep.expand("ablation", "smoke", tmp_path, datasets="hopper-medium", algos="td3_bc", seeds="0")
+    sweep.write_manifest(runs, "ablation", "smoke")
+    done, failed, running = runs[0].out, runs[1].out, runs[2].out
+    done.mkdir(parents=True)
+    results.atomic_write_json(done / results.DONE_FILE, {"status": "done", "steps": 300})
+    failed.mkdir(parents=True)
+    sweep._write_error(failed, 2, "RunError: boom")
+    lock = sweep._try_lock(running)
+    try:
+        assert sweep.is_running(running)
+        (st,) = sweep.sweep_status(tmp_path)
+        counts = st.counts()
+        assert counts == {"done": 1, "diverged": 0, "running": 1, "failed": 1, "incomplete": 0,
+                          "not started": len(runs) - 3}
+        rate = sweep.DEFAULT_CORE_S_PER_STEP["td3_bc"]
+        assert st.cpu_hours_left == pytest.approx((len(runs) - 1) * 300 * rate / 3600)
+        text = sweep.format_status([st])
+        assert "RunError: boom" in text and "ablation" in text
+    finally:
+        lock.close()
+    assert not sweep.is_running(running)
+
+
+# --------------------------------------------------------------------------- failures
+
+
+def test_a_failed_run_is_reported_retried_once_and_does_not_stop_the_rest(tmp_path, data_dir):
+    runs = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-random", algos="td3_bc", seeds="0,1",
+                        data_dir=data_dir, overrides={"hidden": 32, "batch_size": 64, "steps": 60, "eval_every": 0})
+    bad, good = runs
+    bad.out.mkdir(parents=True)  # the directory of another run: train_many refuses it, every time
+    results.atomic_write_json(bad.out / results.CONFIG_FILE, {"config": bad.config.replace(rho=5.0).to_dict()})
+    logs = []
+    report = sweep.run_sweep(runs, backend="local", workers=1, grid="table1", budget="smoke", log=logs.append)
+    assert report.done == [good.name] and list(report.failed) == [bad.name]
+    assert "another config" in report.failed[bad.name] and not report.ok
+    assert results.read_run(good.out).status == "done" and not (good.out / sweep.ERROR_FILE).exists()
+    ends = [a for a in sweep.read_attempts(bad.out) if a["event"] == "end"]
+    assert [a["status"] for a in ends] == ["failed", "failed"]  # the group's try, then one retry alone
+    starts = [a for a in sweep.read_attempts(bad.out) if a["event"] == "start"]
+    assert [len(a["group"]) for a in starts] == [2, 1]
+    assert json.loads((bad.out / sweep.ERROR_FILE).read_text())["attempt"] == 2
+    assert sum("retrying alone" in line for line in logs) == 2  # both runs of the failed group
+    (st,) = sweep.sweep_status(tmp_path)
+    assert st.counts()["failed"] == 1 and st.counts()["done"] == 1
+
+
+# --------------------------------------------------------------------------- kill and resume
+
+
+def kill_midway(proc, root: Path, group: bool, timeout: float = 150.0) -> None:
+    """SIGKILL the sweep (its driver, or its whole process group) as soon as a run has a checkpoint."""
+    t0 = time.monotonic()
+    while not any(root.rglob(results.CHECKPOINT_FILE)):
+        if proc.poll() is not None:
+            pytest.fail(f"the sweep ended before it could be killed:\n{proc.stdout.read()}")
+        if time.monotonic() - t0 > timeout:
+            proc.kill()
+            pytest.fail("no checkpoint appeared")
+        time.sleep(0.01)
+    if group:
+        os.killpg(proc.pid, signal.SIGKILL)
+    else:
+        proc.kill()
+    proc.wait()
+    # nothing of the killed sweep may train on: every run's lock is free within seconds
+    deadline = time.monotonic() + 30
+    while any(sweep.is_running(d) for d in root.rglob("*") if (d / sweep.LOCK_FILE).exists()):
+        assert time.monotonic() < deadline, "a worker of the killed sweep is still training"
+        time.sleep(0.2)
+
+
+def check_complete_once(root: Path) -> dict[str, list[dict]]:
+    """Every run finished exactly once, its evaluations complete and unique; returns the attempt logs."""
+    dirs = run_dirs(root)
+    assert len(dirs) == N_SMOKE
+    budget = sweep.BUDGETS["smoke"]
+    logs = {}
+    for d in dirs:
+        rec = results.read_run(d)
+        assert rec.status == "done" and rec.done["steps"] == budget.steps
+        assert list(rec.evals["step"]) == list(range(budget.eval_every, budget.steps + 1, budget.eval_every))
+        assert rec.metrics["step"].is_unique and pd.Series(rec.evals["step"]).is_unique
+        assert not (d / results.CHECKPOINT_FILE).exists()
+        attempts = sweep.read_attempts(d)
+        starts = [a for a in attempts if a["event"] == "start"]
+        ends = [a for a in attempts if a["event"] == "end"]
+        assert [e["status"] for e in ends] == ["done"], d.name  # finished once, never failed
+        assert ends[0]["id"] == starts[-1]["id"]  # ... by its last attempt: none started after it
+        froms = [a["from_step"] for a in starts]
+        assert froms == sorted(froms) and all(f < budget.steps for f in froms)
+        assert ends[0]["steps_trained"] == budget.steps - froms[-1]
+        logs[d.name] = attempts
+    return logs
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_smoke_sweep_killed_midway_finishes_the_grid_once(backend, tmp_path, data_dir):
+    root = tmp_path / "results"
+    args = [*SMOKE, "--backend", backend, "--data-dir", str(data_dir), "--results", str(root)]
+    proc = sweep_cli(*args)
+    try:
+        # local: kill the driver alone (its workers must die with it); ray: the driver and the Ray
+        # instance it started, as a terminal's kill or a lost node would
+        kill_midway(proc, root, group=(backend == "ray"))
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    killed = {d.name: (d / results.CHECKPOINT_FILE).exists() and not (d / results.DONE_FILE).exists()
+              for d in run_dirs(root)}
+    assert any(killed.values()), "the kill should leave a half-finished run"
+    assert sum(1 for d in run_dirs(root) if (d / results.DONE_FILE).exists()) < N_SMOKE
+
+    proc = sweep_cli(*args)
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, out
+    assert f"{N_SMOKE} done, 0 diverged, 0 failed" in out
+    logs = check_complete_once(root)
+    for name, was_half in killed.items():
+        starts = [a for a in logs[name] if a["event"] == "start"]
+        if was_half:  # resumed from its checkpoint, not from scratch
+            assert len(starts) == 2 and starts[1]["from_step"] > 0, name
+
+    # a third time: nothing to do, nothing rewritten
+    stamps = {d: (d / results.DONE_FILE).stat().st_mtime_ns for d in run_dirs(root)}
+    runs = sweep.expand("table1", "smoke", root, datasets="hopper-random,walker2d-random", algos="td3_bc,sac_bc",
+                        data_dir=data_dir, overrides={"hidden": 32, "batch_size": 64})
+    report = sweep.run_sweep(runs, backend=backend, workers=2, log=lambda _: None)
+    assert len(report.skipped) == N_SMOKE and report.ok
+    assert {d: (d / results.DONE_FILE).stat().st_mtime_ns for d in run_dirs(root)} == stamps
+    assert check_complete_once(root) == logs
+    (st,) = sweep.sweep_status(root)
+    assert st.counts()["done"] == N_SMOKE and st.cpu_hours_left == 0

@@ -1,0 +1,1032 @@
+"""Sweeps: the Table 1 grid and the ablation grids as resumable sweeps, on local cores or a Ray cluster.
+
+A *grid* (:data:`GRIDS`) names algorithms x datasets x Q normalisations x rho values; a *budget*
+(:data:`BUDGETS`) sets steps, seeds and the evaluation cadence (``full`` is the paper's protocol,
+the defaults of :class:`znsac.config.Config`). ``expand`` turns both into runs, one directory each
+under ``<results>/<grid>/<budget>/<run_name>``; ``run_sweep`` trains them; ``sweep_status`` reads
+where they stand. The results directory is the whole state:
+
+- a run with ``done.json`` is finished and never submitted again;
+- a run with ``checkpoint.pt`` resumes from it (``znsac.train.train_many``);
+- ``sweep_attempts.jsonl`` (append-only) records every attempt at a run: a ``start`` line (host,
+  pid, the step it started from, the runs it was stacked with) and, unless the process was killed,
+  an ``end`` line (status, steps, the measured compute per step, the error). A killed sweep,
+  started again, finishes the same grid: finished runs are skipped, killed ones resume from their
+  last checkpoint, and the log shows each run finished exactly once;
+- ``sweep_error.json`` holds a failed run's last error (removed when the run later finishes);
+- ``.sweep.lock`` is held (``flock``) by the process training the run, so two sweeps over one
+  results directory never train one run at once, and ``sweep_status`` can tell a running run from
+  an interrupted one;
+- ``<results>/<grid>/<budget>/sweep.json`` lists the grid's runs (every run ever asked for there).
+
+A failed run (an exception, or its worker process died) is reported with its error and retried
+once, alone; it never stops the rest of the sweep.
+
+Backends. ``local``: ``workers`` processes (one torch thread each), each training one group of runs
+at a time; runs that differ only in seed, dataset of one task and rho (``train.STACKABLE_FIELDS``) and
+resume from the same step train together on stacked networks, up to ``group_size`` per process
+(less compute per run-step than one run per process: 10-15 % less measured here on shared cores,
+about 2x in NOTES.md on a quiet machine; see :data:`DEFAULT_CORE_S_PER_STEP`).
+``ray``: the same groups as Ray tasks, each declaring 1 CPU and its memory
+(:func:`group_memory_bytes`) so that the cluster packs them; ``address=None`` (and no
+``$RAY_ADDRESS``) starts a new local Ray instance with ``workers`` CPUs; ``"auto"`` (the cluster
+``ray start`` runs on this machine), ``"host:6379"`` or ``"ray://host:10001"`` joins a cluster.
+On a cluster ``--results`` and the datasets (``--data-dir``) must be on a path every node sees, and
+``znsac`` must be installed on every node.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fnmatch
+import json
+import math
+import os
+import socket
+import time
+import traceback
+import uuid
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+from znsac.config import ALGOS, Config
+from znsac.errors import ConfigError
+
+ATTEMPTS_FILE = "sweep_attempts.jsonl"
+ERROR_FILE = "sweep_error.json"
+LOCK_FILE = ".sweep.lock"
+MANIFEST_FILE = "sweep.json"
+#: Tries per run in one sweep invocation: the first, and one retry alone.
+TRIES = 2
+#: Runs stacked in one process by default (NOTES: K = 8 per 1-thread process is about the best).
+GROUP_SIZE = 8
+
+# Fields the grid itself sets: an override may not change them.
+_AXES = ("algo", "dataset", "seed", "q_normalization", "rho")
+# Config fields that are a budget's business.
+_BUDGET_FIELDS = ("steps", "eval_every", "eval_episodes", "final_evals", "checkpoint_every", "log_every",
+                  "diagnostics_every")
+
+
+# --------------------------------------------------------------------------- budgets and grids
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Steps, seeds and evaluation cadence of every run of a sweep."""
+
+    name: str
+    description: str
+    steps: int
+    eval_every: int
+    eval_episodes: int
+    final_evals: int
+    seeds: tuple[int, ...]
+    checkpoint_every: int = 10_000
+    log_every: int = 1_000
+    diagnostics_every: int = 5_000
+
+    def config_fields(self) -> dict[str, int]:
+        return {name: getattr(self, name) for name in _BUDGET_FIELDS}
+
+
+_PAPER = Config(algo="td3_bc")
+BUDGETS: dict[str, Budget] = {
+    "smoke": Budget("smoke", "a few hundred steps, two tiny evaluations: checks that the sweep runs end to end",
+                    steps=300, eval_every=150, eval_episodes=2, final_evals=2, seeds=(0, 1),
+                    checkpoint_every=50, log_every=50, diagnostics_every=150),
+    "reduced": Budget("reduced", "the study's budget here: 100k steps, 10 episodes every 5,000 steps, "
+                      "the final 10 evaluations, 3 seeds",
+                      steps=100_000, eval_every=5_000, eval_episodes=10, final_evals=10, seeds=(0, 1, 2)),
+    # The paper's protocol exactly: the Config defaults, and TD3-BC's 5 seeds.
+    "full": Budget("full", "the paper's protocol: 1M steps, 10 episodes every 5,000 steps, the final 10 "
+                   "evaluations, 5 seeds",
+                   steps=_PAPER.steps, eval_every=_PAPER.eval_every, eval_episodes=_PAPER.eval_episodes,
+                   final_evals=_PAPER.final_evals, seeds=(0, 1, 2, 3, 4),
+                   checkpoint_every=_PAPER.checkpoint_every, log_every=_PAPER.log_every,
+                   diagnostics_every=_PAPER.diagnostics_every),
+}
+
+
+def offline_algos() -> tuple[str, ...]:
+    """Every offline algorithm of the study (``ALGOS`` without online ``sac``)."""
+    return tuple(a for a in ALGOS if a != "sac")
+
+
+def _datasets(kinds: Sequence[str] | None = None) -> tuple[str, ...]:
+    from znsac.data import KINDS, TASKS
+
+    return tuple(f"{task}-{kind}" for task in TASKS for kind in (kinds or KINDS))
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Algorithms x datasets x Q normalisations x rho values (None: the algorithm's own, ``auto``)."""
+
+    name: str
+    description: str
+    algos: tuple[str, ...]
+    datasets: tuple[str, ...]
+    q_normalizations: tuple[str | None, ...] = (None,)
+    rhos: tuple[float | None, ...] = (None,)
+
+    @property
+    def cells(self) -> int:
+        return len(self.algos) * len(self.datasets) * len(self.q_normalizations) * len(self.rhos)
+
+
+#: The rho values of the ablations. The paper uses rho = 2.5 only and reports no sweep; these span
+#: TD3-BC's alpha study (sfujim/TD3_BC, alpha in 1..4) and an order of magnitude around 2.5.
+ABLATION_RHOS = (1.0, 2.5, 10.0)
+RHO_SWEEP_RHOS = (0.5, 1.0, 2.5, 5.0, 10.0)
+
+GRIDS: dict[str, Grid] = {
+    "table1": Grid("table1", "Table 1: every offline algorithm on every dataset, each with its own settings",
+                   algos=offline_algos(), datasets=_datasets()),
+    "ablation": Grid("ablation", "SAC-BC and TD3-BC with the fixed lambda (mean_abs, eqs 2/7) or the z-score "
+                     "(eq 8), at three rho values, on the medium datasets",
+                     algos=("td3_bc", "sac_bc"), datasets=_datasets(["medium"]),
+                     q_normalizations=("mean_abs", "zscore"), rhos=ABLATION_RHOS),
+    "rho_sweep": Grid("rho_sweep", "SAC-BC's final score against rho, with either normalisation "
+                      "(SAC-BC with the z-score is ZNSAC-BC), on the medium datasets",
+                      algos=("sac_bc",), datasets=_datasets(["medium"]),
+                      q_normalizations=("mean_abs", "zscore"), rhos=RHO_SWEEP_RHOS),
+}
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep: its config and directory."""
+
+    name: str        # the run directory's name (train.run_name of the config with the dataset's name)
+    dataset: str     # the dataset's name in the grid (hopper-medium), whatever file it is read from
+    config: Config
+    out: Path
+
+    @property
+    def task(self) -> str:
+        from znsac.data import parse_dataset_name
+
+        return parse_dataset_name(self.dataset).env
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """``"0,1,2"``, ``"0-4"`` or a mix (``"0-2,7"``) as a tuple of seeds."""
+    seeds: list[int] = []
+    try:
+        for part in (p.strip() for p in text.split(",") if p.strip()):
+            if "-" in part[1:]:
+                lo, hi = part.split("-", 1)
+                seeds.extend(range(int(lo), int(hi) + 1))
+            else:
+                seeds.append(int(part))
+    except ValueError:
+        raise ConfigError(f"seeds: cannot read {text!r}; give e.g. 0,1,2 or 0-4") from None
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ConfigError(f"seeds: {text!r} must name distinct seeds >= 0")
+    return tuple(seeds)
+
+
+def _split_list(value: str | Sequence[str] | None) -> list[str] | None:
+    if value is None:
+        return None
+    items = value.split(",") if isinstance(value, str) else list(value)
+    items = [str(x).strip() for x in items if str(x).strip()]
+    return items or None
+
+
+def _narrow_datasets(grid: Grid, wanted: list[str] | None) -> tuple[str, ...]:
+    from znsac.data import parse_dataset_name
+
+    if wanted is None:
+        return grid.datasets
+    out: list[str] = []
+    for item in wanted:
+        if any(ch in item for ch in "*?["):
+            hits = [d for d in grid.datasets if fnmatch.fnmatchcase(d, item)]
+            if not hits:
+                raise ConfigError(f"datasets: {item!r} matches none of grid {grid.name}'s datasets "
+                                  f"({', '.join(grid.datasets)})")
+            out.extend(hits)
+        else:
+            parse_dataset_name(item)  # a D4RL name (hopper-medium-v2) is welcome too
+            out.append(item)
+    return tuple(dict.fromkeys(out))
+
+
+def expand(grid: str | Grid, budget: str | Budget, results: str | os.PathLike, *,
+           datasets: str | Sequence[str] | None = None, algos: str | Sequence[str] | None = None,
+           seeds: str | Sequence[int] | None = None, data_dir: str | os.PathLike | None = None,
+           overrides: dict[str, Any] | None = None) -> list[RunSpec]:
+    """The runs of ``grid`` at ``budget``, narrowed, each with its directory under ``results``.
+
+    Args:
+      grid, budget: names in :data:`GRIDS`, :data:`BUDGETS` (or the objects).
+      results: the results root; runs go to ``<results>/<grid>/<budget>/<run_name>``.
+      datasets: names (``hopper-medium``; a D4RL name such as ``hopper-medium-v2`` too) or glob
+        patterns over the grid's datasets (``hopper-*``); comma-separated or a list.
+      algos: a subset of the grid's algorithms.
+      seeds: ``"0-4"``, ``"0,1"`` or a list; default the budget's.
+      data_dir: read dataset ``hopper-medium`` from ``<data_dir>/znsac_hopper_medium-v5.hdf5``
+        (its standard file name) instead of the usual search directories.
+      overrides: other Config fields for every run (``{"device": "cuda"}``); the grid's own axes
+        (algo, dataset, seed, q_normalization, rho) are refused.
+    Returns:
+      The runs, in grid order (algorithm, dataset, normalisation, rho, seed).
+    """
+    from znsac.data import parse_dataset_name
+    from znsac.train import run_name
+
+    g = GRIDS[grid] if isinstance(grid, str) and grid in GRIDS else grid
+    if not isinstance(g, Grid):
+        raise ConfigError(f"grid: unknown grid {grid!r}; choose one of {', '.join(GRIDS)}")
+    b = BUDGETS[budget] if isinstance(budget, str) and budget in BUDGETS else budget
+    if not isinstance(b, Budget):
+        raise ConfigError(f"budget: unknown budget {budget!r}; choose one of {', '.join(BUDGETS)}")
+    overrides = dict(overrides or {})
+    clash = sorted(set(overrides) & set(_AXES))
+    if clash:
+        raise ConfigError(f"overrides: {', '.join(clash)} are the grid's own axes; narrow the grid instead "
+                          f"(--datasets, --algos, --seeds)")
+    chosen_algos = _split_list(algos)
+    if chosen_algos is not None:
+        unknown = [a for a in chosen_algos if a not in g.algos]
+        if unknown:
+            raise ConfigError(f"algos: {', '.join(unknown)} not in grid {g.name} ({', '.join(g.algos)})")
+    algo_list = tuple(chosen_algos) if chosen_algos else g.algos
+    dataset_list = _narrow_datasets(g, _split_list(datasets))
+    if seeds is None:
+        seed_list = b.seeds
+    elif isinstance(seeds, str):
+        seed_list = parse_seeds(seeds)
+    else:
+        seed_list = parse_seeds(",".join(str(int(s)) for s in seeds))
+    root = Path(results).expanduser().resolve() / g.name / b.name
+    base = {**b.config_fields(), "threads": 1, **overrides}
+
+    runs: list[RunSpec] = []
+    for algo in algo_list:
+        for ds in dataset_list:
+            source = ds
+            if data_dir is not None:
+                source = str(Path(data_dir).expanduser().resolve() / parse_dataset_name(ds).filename)
+            for q in g.q_normalizations:
+                for rho in g.rhos:
+                    for seed in seed_list:
+                        axes: dict[str, Any] = {"algo": algo, "dataset": source, "seed": int(seed)}
+                        if q is not None:
+                            axes["q_normalization"] = q
+                        if rho is not None:
+                            axes["rho"] = float(rho)
+                        cfg = Config(**{**base, **axes})
+                        name = run_name(cfg.replace(dataset=ds))
+                        runs.append(RunSpec(name, ds, cfg, root / name))
+    names = [r.name for r in runs]
+    if len(set(names)) != len(names):  # e.g. two dataset names for one file
+        raise ConfigError("datasets: two runs of the sweep would share one directory; list each dataset once")
+    return runs
+
+
+# --------------------------------------------------------------------------- compute estimates
+
+#: Core-seconds per run-step (training and its evaluations) at the paper's sizes (2 x 256, batch 256
+#: (100 for BCQ), fp32, 1 torch thread) for runs stacked K = 8 per process, measured here (2 cores,
+#: torch 2.13 CPU, December 2026) as the CPU time of 600 steps of a K = 8 stack on a 3,000-sample
+#: hopper dataset (the difference of a 900- and a 300-step run, so start-up is excluded): TD3-BC 5.4
+#: ms, SAC-BC 9.2, ZNSAC-BC 9.1, IQL 7.7, BCQ about 38 (from one 300-step run); one run alone (K = 1)
+#: took 6.3 ms (TD3-BC) and 10.3 ms (SAC-BC). Two other training processes shared the cores, so these
+#: are upper bounds (NOTES.md has 4.1-4.4 ms per stacked agent-step on a quiet machine). About 0.4 ms
+#: is added for the evaluations (10 episodes every 5,000 steps), logging and checkpoints. Used until
+#: the results directory holds measured runs of the same algorithm and sizes.
+DEFAULT_CORE_S_PER_STEP: dict[str, float] = {"td3_bc": 0.0058, "sac_bc": 0.0096, "znsac_bc": 0.0096,
+                                             "iql": 0.0081, "bcq": 0.038}
+_FALLBACK_CORE_S_PER_STEP = 0.0060
+
+
+def _rate_key(config: dict) -> tuple:
+    return (config["algo"], config["hidden"], config["depth"], config["batch_size"], config.get("precision", "fp32"))
+
+
+def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike]) -> dict[tuple, float]:
+    """Median core-seconds per run-step of the finished attempts under ``roots``, by (algo, hidden,
+    depth, batch size, precision), from the attempt logs' ``end`` lines."""
+    import statistics
+
+    if isinstance(roots, (str, os.PathLike)):
+        roots = [roots]
+    by_key: dict[tuple, list[float]] = {}
+    for root in roots:
+        root = Path(root)
+        if not root.exists():
+            continue
+        for log in root.rglob(ATTEMPTS_FILE):
+            cfg_path = log.parent / "config.json"
+            if not cfg_path.exists():
+                continue
+            try:
+                config = json.loads(cfg_path.read_text())["config"]
+            except (OSError, ValueError, KeyError):
+                continue
+            for rec in read_attempts(log.parent):
+                rate = rec.get("core_s_per_step")
+                if rec.get("event") == "end" and rec.get("status") == "done" and rate and rec.get("steps_trained", 0) >= 100:
+                    by_key.setdefault(_rate_key(config), []).append(float(rate))
+    return {k: statistics.median(v) for k, v in by_key.items()}
+
+
+def core_s_per_step(config: Config | dict, rates: dict[tuple, float] | None = None) -> tuple[float, str]:
+    """Core-seconds per step of a run like ``config``: measured (``rates``) or the default; and which."""
+    c = config.to_dict() if isinstance(config, Config) else config
+    key = _rate_key(c)
+    if rates and key in rates:
+        return rates[key], "measured"
+    paper_size = c["hidden"] == 256 and c["depth"] == 2
+    if paper_size and c["algo"] in DEFAULT_CORE_S_PER_STEP:
+        return DEFAULT_CORE_S_PER_STEP[c["algo"]], "default"
+    return DEFAULT_CORE_S_PER_STEP.get(c["algo"], _FALLBACK_CORE_S_PER_STEP), "default"
+
+
+def grid_table(budgets: Sequence[str] = tuple(BUDGETS), rates: dict[tuple, float] | None = None,
+               results: str | os.PathLike = "runs/sweeps", by_algo: bool = False):
+    """Every grid at every budget: runs, steps per run and the CPU-hours (core-hours) they take at
+    the measured (``rates``), else default speed; one row per algorithm too with ``by_algo``. A
+    DataFrame, for ``znsac sweep --list`` and the book."""
+    import pandas as pd
+
+    rows = []
+    for gname, g in GRIDS.items():
+        for bname in budgets:
+            runs = expand(gname, bname, results)
+            for algo in (g.algos if by_algo else (None,)):
+                mine = [r for r in runs if algo is None or r.config.algo == algo]
+                secs = sum(core_s_per_step(r.config, rates)[0] * r.config.steps for r in mine)
+                row = {"grid": gname, "budget": bname}
+                if by_algo:
+                    row["algo"] = algo
+                row.update({"runs": len(mine), "steps per run": BUDGETS[bname].steps,
+                            "seeds": len(BUDGETS[bname].seeds), "CPU-hours": secs / 3600})
+                rows.append(row)
+    return pd.DataFrame(rows)
+
+
+# --------------------------------------------------------------------------- run directories
+
+
+def read_attempts(run_dir: str | os.PathLike) -> list[dict]:
+    """The lines of a run's attempt log (a torn last line, from a kill mid-write, is ignored)."""
+    path = Path(run_dir) / ATTEMPTS_FILE
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        with contextlib.suppress(ValueError):
+            out.append(json.loads(line))
+    return out
+
+
+def _append_attempt(run_dir: Path, record: dict) -> None:
+    """Append one JSON line (one ``write`` on an O_APPEND file, then fsync)."""
+    line = (json.dumps(record, sort_keys=True, default=str) + "\n").encode()
+    fd = os.open(run_dir / ATTEMPTS_FILE, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    try:
+        os.write(fd, line)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_error(run_dir: Path, attempt: int, error: str, tb: str = "") -> None:
+    from znsac.results import atomic_write_json
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run_dir / ERROR_FILE, {"attempt": attempt, "error": error, "traceback": tb,
+                                             "time": _now(), "host": socket.gethostname()})
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+def _try_lock(run_dir: Path, shared: bool = False, tries: int = 5):
+    """An open file holding ``flock`` on the run's lock file, or None if another process holds it."""
+    import fcntl
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    f = open(run_dir / LOCK_FILE, "a+")
+    mode = (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB
+    for i in range(tries):
+        try:
+            fcntl.flock(f, mode)
+            return f
+        except BlockingIOError:
+            if i + 1 < tries:
+                time.sleep(0.1)
+    f.close()
+    return None
+
+
+def is_running(run_dir: str | os.PathLike) -> bool:
+    """Whether a process holds the run's lock now."""
+    run_dir = Path(run_dir)
+    if not (run_dir / LOCK_FILE).exists():
+        return False
+    f = _try_lock(run_dir, shared=True, tries=1)
+    if f is None:
+        return True
+    f.close()
+    return False
+
+
+def checkpoint_step(run_dir: str | os.PathLike) -> int:
+    """The step of a run's checkpoint (0 without one, or if it cannot be read)."""
+    from znsac.results import CHECKPOINT_FILE
+
+    path = Path(run_dir) / CHECKPOINT_FILE
+    if not path.exists():
+        return 0
+    import torch
+
+    try:
+        return int(torch.load(path, map_location="cpu", weights_only=False)["step"])
+    except Exception:  # noqa: BLE001 -- train_many reports the broken file when it gets there
+        return 0
+
+
+def is_finished(run_dir: str | os.PathLike) -> bool:
+    from znsac.results import DONE_FILE
+
+    return (Path(run_dir) / DONE_FILE).exists()
+
+
+# --------------------------------------------------------------------------- groups
+
+
+@dataclass
+class Group:
+    """Runs trained together in one process (one task, configs equal but for STACKABLE_FIELDS)."""
+
+    runs: list[RunSpec]
+    attempt: int = 1
+    memory_bytes: int = 0
+
+    def payload(self, backend: str) -> dict:
+        return {"runs": [{"name": r.name, "out": str(r.out), "config": r.config.to_dict()} for r in self.runs],
+                "attempt": self.attempt, "backend": backend}
+
+
+def group_runs(runs: Sequence[RunSpec], group_size: int = GROUP_SIZE, workers: int = 1,
+               start_steps: dict[str, int] | None = None) -> list[Group]:
+    """Stack the runs that can train together, ``group_size`` at most per group, sizes balanced.
+
+    Runs share a group when they have one task, the same config apart from
+    ``train.STACKABLE_FIELDS`` and ``train.RUNTIME_FIELDS``, and resume from the same step
+    (``start_steps``, by run name; default 0). When there are fewer groups than ``workers``, the
+    largest groups are split so that every worker has one.
+    """
+    from znsac.train import RUNTIME_FIELDS, STACKABLE_FIELDS
+
+    if group_size < 1:
+        raise ConfigError(f"group_size: must be >= 1, got {group_size}")
+    start_steps = start_steps or {}
+    buckets: dict[tuple, list[RunSpec]] = {}
+    for r in runs:
+        rest = tuple(sorted((k, repr(v)) for k, v in r.config.to_dict().items()
+                            if k not in STACKABLE_FIELDS and k not in RUNTIME_FIELDS))
+        buckets.setdefault((r.task, start_steps.get(r.name, 0), rest), []).append(r)
+    chunks: list[list[RunSpec]] = []
+    for members in buckets.values():
+        n = math.ceil(len(members) / group_size)
+        size, extra = divmod(len(members), n)
+        i = 0
+        for j in range(n):
+            k = size + (1 if j < extra else 0)
+            chunks.append(members[i:i + k])
+            i += k
+    while len(chunks) < workers:
+        big = max(range(len(chunks)), key=lambda j: len(chunks[j]), default=None)
+        if big is None or len(chunks[big]) < 2:
+            break
+        members = chunks.pop(big)
+        half = (len(members) + 1) // 2
+        chunks[big:big] = [members[:half], members[half:]]
+    return [Group(c) for c in chunks]
+
+
+#: Memory a training process needs on top of its datasets (torch, MuJoCo, Python) and per run.
+BASE_MEMORY = 1 << 30
+RUN_MEMORY = 64 << 20
+#: Per dataset when its file is not at hand: about a 1M-sample file's tensors.
+DEFAULT_DATASET_MEMORY = 768 << 20
+
+
+def group_memory_bytes(group: Group, dataset_files: dict[str, Path] | None = None) -> int:
+    """The memory a group's process declares to Ray: a base, 3x each distinct dataset file's size
+    (the file's arrays and the transitions' tensors, states and next states), and a share per run."""
+    total = BASE_MEMORY + RUN_MEMORY * len(group.runs)
+    for ds in {r.config.dataset for r in group.runs}:
+        path = (dataset_files or {}).get(ds)
+        total += 3 * path.stat().st_size if path is not None and path.exists() else DEFAULT_DATASET_MEMORY
+    return int(total)
+
+
+# --------------------------------------------------------------------------- one group, in a worker
+
+
+def run_group(payload: dict) -> list[dict]:
+    """Train one group in this process (what a local worker or a Ray task runs). Never raises for a
+    run's failure: returns one outcome per run (``name``, ``status``: done, diverged, skipped (done
+    before), busy (another process holds it), failed; ``error``)."""
+    from znsac import results
+    from znsac.train import train_many
+
+    runs = payload["runs"]
+    attempt = int(payload.get("attempt", 1))
+    outcomes: dict[str, dict] = {}
+    locks, todo = [], []
+    try:
+        for r in runs:
+            out = Path(r["out"])
+            lock = _try_lock(out)
+            if lock is None:
+                outcomes[r["name"]] = {"name": r["name"], "status": "busy",
+                                       "error": "another process is training this run"}
+                continue
+            if is_finished(out):  # finished between the driver's look and this lock
+                lock.close()
+                outcomes[r["name"]] = {"name": r["name"], "status": "skipped"}
+                continue
+            locks.append(lock)
+            todo.append(r)
+        if not todo:
+            return [outcomes[r["name"]] for r in runs]
+        attempt_id = uuid.uuid4().hex[:12]
+        from_steps = {r["name"]: checkpoint_step(r["out"]) for r in todo}
+        host, pid = socket.gethostname(), os.getpid()
+        for r in todo:
+            _append_attempt(Path(r["out"]), {
+                "event": "start", "id": attempt_id, "attempt": attempt, "time": _now(), "host": host, "pid": pid,
+                "backend": payload.get("backend"), "from_step": from_steps[r["name"]],
+                "group": [x["name"] for x in todo]})
+        t0, c0 = time.perf_counter(), time.process_time()
+        try:
+            records = train_many([Config.from_dict(r["config"]) for r in todo], [Path(r["out"]) for r in todo],
+                                 progress=False)
+        except Exception as err:  # noqa: BLE001 -- reported per run, retried by the driver
+            msg, tb = f"{type(err).__name__}: {err}", traceback.format_exc()
+            for r in todo:
+                _write_error(Path(r["out"]), attempt, msg, tb)
+                _append_attempt(Path(r["out"]), {"event": "end", "id": attempt_id, "time": _now(),
+                                                 "status": "failed", "error": msg})
+                outcomes[r["name"]] = {"name": r["name"], "status": "failed", "error": msg}
+            return [outcomes[r["name"]] for r in runs]
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        trained = {r["name"]: max(int((rec.done or {}).get("steps", 0)) - from_steps[r["name"]], 0)
+                   for r, rec in zip(todo, records)}
+        rate = wall / max(sum(trained.values()), 1)  # one core per process: core-s per run-step
+        cpu_rate = cpu / max(sum(trained.values()), 1)
+        for r, rec in zip(todo, records):
+            out = Path(r["out"])
+            status = rec.status if rec.status in ("done", "diverged") else "failed"
+            end = {"event": "end", "id": attempt_id, "time": _now(), "status": status,
+                   "steps": int((rec.done or {}).get("steps", 0)), "from_step": from_steps[r["name"]],
+                   "steps_trained": trained[r["name"]], "wall_s": round(wall, 3), "group_size": len(todo),
+                   "core_s_per_step": rate, "cpu_s_per_step": cpu_rate, "score": rec.score}
+            if status == "failed":
+                end["error"] = f"training ended without {results.DONE_FILE}"
+                _write_error(out, attempt, end["error"])
+            elif (out / ERROR_FILE).exists():
+                (out / ERROR_FILE).unlink()
+            _append_attempt(out, end)
+            outcomes[r["name"]] = {"name": r["name"], "status": status, "error": end.get("error"),
+                                   "score": rec.score}
+        return [outcomes[r["name"]] for r in runs]
+    finally:
+        for lock in locks:
+            lock.close()
+
+
+def _worker_main(conn) -> None:
+    """A local worker process: dies with its parent, one torch thread, trains the groups it is sent
+    until it is sent None (one process for many groups: torch's imports cost seconds)."""
+    _die_with_parent()
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+    while True:
+        try:
+            payload = conn.recv()
+        except EOFError:
+            return
+        if payload is None:
+            return
+        conn.send(run_group(payload))
+
+
+def _die_with_parent() -> None:
+    """Linux: SIGKILL this process when the process that started it dies (a killed sweep leaves no
+    worker behind to race its successor)."""
+    import ctypes
+    import signal
+
+    with contextlib.suppress(Exception):
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        if os.getppid() == 1:  # the parent died before prctl
+            os._exit(1)
+
+
+def _ray_run_group(payload: dict) -> list[dict]:
+    import torch
+
+    torch.set_num_threads(1)
+    return run_group(payload)
+
+
+# --------------------------------------------------------------------------- backends
+
+
+class _LocalBackend:
+    """``workers`` worker processes (spawned, each one torch thread), one group at a time each."""
+
+    name = "local"
+
+    def __init__(self, workers: int):
+        import multiprocessing as mp
+
+        self.ctx = mp.get_context("spawn")
+        self.workers = max(1, workers)
+        self.queue: deque[Group] = deque()
+        self.idle: list[tuple] = []          # (process, connection)
+        self.busy: dict[Any, tuple] = {}     # process sentinel -> (process, connection, group)
+
+    def submit(self, group: Group) -> None:
+        self.queue.append(group)
+
+    def pending(self) -> int:
+        return len(self.queue) + len(self.busy)
+
+    def _start_worker(self) -> tuple:
+        parent, child = self.ctx.Pipe(duplex=True)
+        proc = self.ctx.Process(target=_worker_main, args=(child,), name="znsac-sweep-worker")
+        proc.start()
+        child.close()
+        return proc, parent
+
+    def _fill(self) -> None:
+        while self.queue and len(self.busy) < self.workers:
+            proc, conn = self.idle.pop() if self.idle else self._start_worker()
+            group = self.queue.popleft()
+            conn.send(group.payload(self.name))
+            self.busy[proc.sentinel] = (proc, conn, group)
+
+    def wait(self) -> tuple[Group, list[dict] | None, str | None]:
+        from multiprocessing.connection import wait
+
+        self._fill()
+        conns = {entry[1]: sentinel for sentinel, entry in self.busy.items()}
+        ready = wait(list(conns) + list(self.busy))
+        for obj in ready:  # a result, if there is one, before a death
+            if obj in conns:
+                proc, conn, group = self.busy.pop(conns[obj])
+                try:
+                    result = conn.recv()
+                except (EOFError, OSError):
+                    result = None
+                if result is not None:
+                    self.idle.append((proc, conn))
+                    return group, result, None
+                self.busy[proc.sentinel] = (proc, conn, group)
+        sentinel = next(obj for obj in ready if obj in self.busy)
+        proc, conn, group = self.busy.pop(sentinel)
+        proc.join()
+        conn.close()
+        code = proc.exitcode
+        why = f"killed by signal {-code}" if code is not None and code < 0 else f"exit status {code}"
+        return group, None, f"worker process died ({why}) before reporting"
+
+    def close(self) -> None:
+        for proc, conn in self.idle:
+            with contextlib.suppress(OSError):
+                conn.send(None)
+        for proc, conn in self.idle:
+            proc.join(timeout=10)
+            conn.close()
+        for proc, conn, _ in self.busy.values():
+            if proc.is_alive():
+                proc.kill()
+            proc.join()
+            conn.close()
+        for proc, _ in self.idle:
+            if proc.is_alive():
+                proc.kill()
+        self.idle.clear()
+        self.busy.clear()
+
+
+class _RayBackend:
+    """Every group as a Ray task declaring 1 CPU and its memory; Ray schedules and packs them."""
+
+    name = "ray"
+
+    def __init__(self, address: str | None, workers: int, log: Callable[[str], None]):
+        import ray
+
+        self.ray = ray
+        self.started = False
+        if not ray.is_initialized():
+            address = address or os.environ.get("RAY_ADDRESS") or None
+            if address:
+                ray.init(address=address)
+            else:  # "local": a new instance, even if a `ray start` cluster runs on this machine
+                ray.init(address="local", num_cpus=workers, include_dashboard=False,
+                         object_store_memory=256 << 20)
+            self.started = True
+        res = ray.cluster_resources()
+        log(f"znsac sweep: Ray cluster with {res.get('CPU', 0):g} CPUs, "
+            f"{res.get('memory', 0) / 2**30:.1f} GiB for tasks")
+        self.task = ray.remote(_ray_run_group)
+        self.refs: dict[Any, Group] = {}
+
+    def submit(self, group: Group) -> None:
+        ref = self.task.options(num_cpus=1, memory=group.memory_bytes, max_retries=0,
+                                name=f"znsac:{group.runs[0].name}+{len(group.runs) - 1}").remote(group.payload(self.name))
+        self.refs[ref] = group
+
+    def pending(self) -> int:
+        return len(self.refs)
+
+    def wait(self) -> tuple[Group, list[dict] | None, str | None]:
+        ready, _ = self.ray.wait(list(self.refs), num_returns=1)
+        group = self.refs.pop(ready[0])
+        try:
+            return group, self.ray.get(ready[0]), None
+        except Exception as err:  # noqa: BLE001 -- a crashed worker, an out-of-memory kill, ...
+            return group, None, f"Ray task failed: {type(err).__name__}: {str(err).strip().splitlines()[0]}"
+
+    def close(self) -> None:
+        for ref in list(self.refs):
+            with contextlib.suppress(Exception):
+                self.ray.cancel(ref, force=True)
+        self.refs.clear()
+        if self.started:
+            self.ray.shutdown()
+
+
+# --------------------------------------------------------------------------- the driver
+
+
+@dataclass
+class SweepReport:
+    """What one sweep invocation did."""
+
+    total: int
+    skipped: list[str] = field(default_factory=list)   # finished before this invocation
+    done: list[str] = field(default_factory=list)
+    diverged: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    busy: list[str] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed and not self.busy
+
+
+def write_manifest(runs: Sequence[RunSpec], grid: str, budget: str) -> None:
+    """Record the runs asked for in each ``<results>/<grid>/<budget>/sweep.json`` (merged with earlier ones)."""
+    from znsac.results import atomic_write_json
+
+    by_dir: dict[Path, list[RunSpec]] = {}
+    for r in runs:
+        by_dir.setdefault(r.out.parent, []).append(r)
+    for root, members in by_dir.items():
+        root.mkdir(parents=True, exist_ok=True)
+        path = root / MANIFEST_FILE
+        old = json.loads(path.read_text()).get("runs", {}) if path.exists() else {}
+        new = {**old, **{r.name: {"dataset": r.dataset, "config": r.config.to_dict()} for r in members}}
+        if new != old or not path.exists():
+            atomic_write_json(path, {"grid": grid, "budget": budget, "runs": new})
+
+
+def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int | None = None,
+              address: str | None = None, group_size: int = GROUP_SIZE, grid: str = "custom",
+              budget: str = "custom", log: Callable[[str], None] = print) -> SweepReport:
+    """Train every unfinished run of ``runs``; finished runs are skipped, killed ones resume.
+
+    Args:
+      backend: ``local`` (processes on this machine) or ``ray``.
+      workers: processes at a time (local), CPUs of the local Ray instance; default all cores.
+      address: a Ray cluster's address (``auto``, ``ray://host:10001``); None starts a local instance.
+      group_size: most runs stacked in one process (1: one run per process).
+    Returns:
+      A SweepReport; failures are in it (and in each run's sweep_error.json), never raised.
+    """
+    from znsac.train import resolve_dataset
+
+    if backend not in ("local", "ray"):
+        raise ConfigError(f"backend: must be local or ray, got {backend!r}")
+    if address and backend != "ray":
+        raise ConfigError("address: only the ray backend joins a cluster")
+    workers = workers or os.cpu_count() or 1
+    t0 = time.perf_counter()
+    report = SweepReport(total=len(runs))
+    write_manifest(runs, grid, budget)
+    todo = []
+    for r in runs:
+        if is_finished(r.out):
+            report.skipped.append(r.name)
+        else:
+            todo.append(r)
+    log(f"znsac sweep: {len(runs)} runs, {len(report.skipped)} finished before, {len(todo)} to train "
+        f"({backend} backend)")
+    if not todo:
+        report.wall_s = time.perf_counter() - t0
+        return report
+
+    # Datasets: made (ours) or found once, here, before any worker needs them.
+    files: dict[str, Path] = {}
+    bad: dict[str, str] = {}
+    for ds in dict.fromkeys(r.config.dataset for r in todo):
+        try:
+            files[ds] = resolve_dataset(ds)
+        except Exception as err:  # noqa: BLE001 -- the runs on it fail, the rest go on
+            bad[ds] = f"{type(err).__name__}: {err}"
+    for r in [r for r in todo if r.config.dataset in bad]:
+        report.failed[r.name] = bad[r.config.dataset]
+        _write_error(r.out, 1, bad[r.config.dataset])
+        log(f"znsac sweep: FAILED {r.name}: {bad[r.config.dataset]}")
+    todo = [r for r in todo if r.config.dataset not in bad]
+
+    starts = {r.name: checkpoint_step(r.out) for r in todo}
+    groups = group_runs(todo, group_size, workers, starts)
+    for g in groups:
+        g.memory_bytes = group_memory_bytes(g, files)
+    by_name = {r.name: r for r in todo}
+    resumed = sum(1 for s in starts.values() if s > 0)
+    log(f"znsac sweep: {len(groups)} processes of up to {max(len(g.runs) for g in groups)} stacked runs"
+        + (f"; {resumed} runs resume from a checkpoint" if resumed else ""))
+
+    engine = _LocalBackend(workers) if backend == "local" else _RayBackend(address, workers, log)
+    finished = 0
+    try:
+        for g in groups:
+            engine.submit(g)
+        while engine.pending():
+            group, outcomes, crash = engine.wait()
+            if outcomes is None:  # the whole process died: nobody wrote the runs' errors
+                outcomes = []
+                for r in group.runs:
+                    if is_finished(r.out):
+                        outcomes.append({"name": r.name, "status": "done"})
+                        continue
+                    _write_error(r.out, group.attempt, crash)
+                    with contextlib.suppress(OSError):
+                        _append_attempt(r.out, {"event": "end", "id": None, "time": _now(), "status": "failed",
+                                                "error": crash, "attempt": group.attempt})
+                    outcomes.append({"name": r.name, "status": "failed", "error": crash})
+            for o in outcomes:
+                name, status = o["name"], o["status"]
+                if status in ("done", "skipped"):
+                    report.done.append(name)
+                elif status == "diverged":
+                    report.diverged.append(name)
+                elif status == "busy":
+                    report.busy.append(name)
+                    log(f"znsac sweep: {name}: held by another process; left to it")
+                    continue
+                elif group.attempt < TRIES:
+                    log(f"znsac sweep: FAILED {name} (try {group.attempt} of {TRIES}): {o['error']}; retrying alone")
+                    engine.submit(Group([by_name[name]], attempt=group.attempt + 1,
+                                        memory_bytes=group_memory_bytes(Group([by_name[name]]), files)))
+                    continue
+                else:
+                    report.failed[name] = o["error"]
+                    log(f"znsac sweep: FAILED {name} (try {group.attempt} of {TRIES}): {o['error']}")
+                    continue
+                finished += 1
+                score = o.get("score")
+                log(f"znsac sweep: [{finished}/{len(todo)}] {name}: {status}"
+                    + (f", score {score:.1f}" if isinstance(score, float) and math.isfinite(score) else ""))
+    finally:
+        engine.close()
+    report.wall_s = time.perf_counter() - t0
+    return report
+
+
+# --------------------------------------------------------------------------- status
+
+
+@dataclass
+class RunState:
+    name: str
+    algo: str
+    state: str                 # done | diverged | running | failed | incomplete | not started
+    step: int                  # steps done (the checkpoint's for an unfinished run)
+    steps: int
+    error: str | None = None
+
+
+@dataclass
+class GridStatus:
+    grid: str
+    budget: str
+    path: Path
+    runs: list[RunState]
+    cpu_hours_left: float
+    rate_source: str           # measured | default | measured+default
+
+    def counts(self) -> dict[str, int]:
+        out = {s: 0 for s in ("done", "diverged", "running", "failed", "incomplete", "not started")}
+        for r in self.runs:
+            out[r.state] += 1
+        return out
+
+
+def run_state(run_dir: Path) -> tuple[str, int, str | None]:
+    """(state, step, error) of one run directory."""
+    from znsac import results
+
+    if is_finished(run_dir):
+        done = json.loads((run_dir / results.DONE_FILE).read_text())
+        return ("diverged" if done.get("status") == "diverged" else "done"), int(done.get("steps", 0)), None
+    step = checkpoint_step(run_dir)
+    if is_running(run_dir):
+        return "running", step, None
+    if (run_dir / ERROR_FILE).exists():
+        with contextlib.suppress(OSError, ValueError):
+            return "failed", step, json.loads((run_dir / ERROR_FILE).read_text()).get("error")
+        return "failed", step, "(unreadable error file)"
+    if step > 0 or read_attempts(run_dir):
+        return "incomplete", step, None
+    return "not started", 0, None
+
+
+def sweep_status(results: str | os.PathLike) -> list[GridStatus]:
+    """Where every sweep under ``results`` stands (one entry per ``<grid>/<budget>`` directory)."""
+    root = Path(results).expanduser()
+    rates = measured_rates(root)
+    out = []
+    for manifest in sorted(root.rglob(MANIFEST_FILE)):
+        m = json.loads(manifest.read_text())
+        states, secs, sources = [], 0.0, set()
+        for name, entry in sorted(m["runs"].items()):
+            cfg = entry["config"]
+            state, step, error = run_state(manifest.parent / name)
+            states.append(RunState(name, cfg["algo"], state, step, int(cfg["steps"]), error))
+            if state not in ("done", "diverged"):
+                rate, source = core_s_per_step(cfg, rates)
+                secs += rate * max(int(cfg["steps"]) - step, 0)
+                sources.add(source)
+        out.append(GridStatus(m.get("grid", manifest.parent.parent.name), m.get("budget", manifest.parent.name),
+                              manifest.parent, states, secs / 3600, "+".join(sorted(sources)) or "-"))
+    return out
+
+
+def format_status(statuses: Sequence[GridStatus]) -> str:
+    """The text of ``znsac sweep status``."""
+    if not statuses:
+        return "no sweeps found"
+    lines = []
+    head = f"{'grid':<10} {'budget':<8} {'runs':>5} {'done':>5} {'diverged':>8} {'running':>7} {'failed':>6} " \
+           f"{'incomplete':>10} {'not started':>11} {'CPU-h left':>10}"
+    lines.append(head)
+    for s in statuses:
+        c = s.counts()
+        lines.append(f"{s.grid:<10} {s.budget:<8} {len(s.runs):>5} {c['done']:>5} {c['diverged']:>8} "
+                     f"{c['running']:>7} {c['failed']:>6} {c['incomplete']:>10} {c['not started']:>11} "
+                     f"{s.cpu_hours_left:>10.2f}")
+    for s in statuses:
+        for r in s.runs:
+            if r.state == "failed":
+                lines.append(f"  failed: {s.grid}/{s.budget}/{r.name} at step {r.step}: {r.error}")
+    sources = {s.rate_source for s in statuses}
+    lines.append("CPU-hours left: core-hours to finish at " + (
+        "the speed measured in these results" if sources <= {"measured", "-"} else
+        "the measured speed where these results have one, else the default of znsac.sweep.DEFAULT_CORE_S_PER_STEP"))
+    return "\n".join(lines)
+
+
+def format_grids(results: str | os.PathLike = "runs/sweeps") -> str:
+    """The text of ``znsac sweep --list``: each grid, its axes, and its size at every budget."""
+    rates = measured_rates(results)
+    table = grid_table(rates=rates, results=results)
+    lines = []
+    for gname, g in GRIDS.items():
+        lines.append(f"{gname}: {g.description}")
+        lines.append(f"  algorithms: {', '.join(g.algos)}")
+        lines.append(f"  datasets:   {', '.join(g.datasets)}")
+        if g.q_normalizations != (None,):
+            lines.append(f"  Q normalisation: {', '.join(str(q) for q in g.q_normalizations)}")
+        if g.rhos != (None,):
+            lines.append(f"  rho: {', '.join(f'{r:g}' for r in g.rhos)}")
+        for _, row in table[table["grid"] == gname].iterrows():
+            lines.append(f"  --budget {row['budget']:<8} {row['runs']:>4} runs x {row['steps per run']:>9,} steps "
+                         f"({row['seeds']} seeds): {row['CPU-hours']:,.1f} CPU-hours")
+    lines.append("budgets:")
+    for b in BUDGETS.values():
+        lines.append(f"  {b.name:<8} {b.description}")
+    lines.append("CPU-hours: core-hours at the speed measured under --results, else znsac.sweep.DEFAULT_CORE_S_PER_STEP")
+    return "\n".join(lines)
