@@ -3,6 +3,7 @@ their parameters and stored outputs, and the helpers of ``znsac.book`` they shar
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -220,9 +221,18 @@ def test_manifest_tables(tmp_path):
 def test_notebooks_read_records_when_there_are_some(tmp_path):
     """Given a results directory with finished runs (here the tiny smoke set's), the notebooks read
     them as study results: no smoke banner, nothing trained, Table 1's CSV where it is told."""
-    records = book.smoke_dir(book.smoke_preset("tiny")) / "runs"
-    book.get_runs([book.algo_variant(a) for a in ("td3_bc", "sac_bc", "znsac_bc")], dataset=None, rhos=[2.5],
-                  preset="tiny")  # make sure they exist
+    smoke = book.get_runs([book.algo_variant(a) for a in ("td3_bc", "sac_bc", "znsac_bc")], dataset=None,
+                          rhos=[2.5], preset="tiny")
+    records = tmp_path / "results"
+    for rec in smoke.records:
+        shutil.copytree(rec.path, records / rec.path.name)
+    # and a run that diverged before its first evaluation: no score, left out of Table 1
+    bad = book.make_config("td3_bc", "mean_abs", smoke.records[0].config["dataset"], 2.5, 7,
+                           steps=smoke.records[0].config["steps"])
+    (records / "bad").mkdir()
+    results.atomic_write_json(records / "bad" / results.CONFIG_FILE, {"config": bad.to_dict(), "meta": {"env": "hopper"}})
+    results.atomic_write_text(records / "bad" / results.EVALS_FILE, "")
+    results.atomic_write_json(records / "bad" / results.DONE_FILE, {"status": "diverged", "steps": 3})
     csv_path = tmp_path / "table1.csv"
     for name, params in (("table1", {"table_csv": str(csv_path)}), ("figure2", {}),
                          ("ablation", {"dataset": "hopper-random", "algos": ["sac_bc"]})):
@@ -236,3 +246,5 @@ def test_notebooks_read_records_when_there_are_some(tmp_path):
     written = pd.read_csv(csv_path)
     assert set(written["algo"]) == {"td3_bc", "sac_bc", "znsac_bc"}
     assert (written["dataset"] == "znsac-hopper-random-v5").all()
+    assert sorted(zip(written["algo"], written["n_seeds"], written["n_scored"])) == [
+        ("sac_bc", 2, 2), ("td3_bc", 3, 2), ("znsac_bc", 2, 2)]
