@@ -124,3 +124,10 @@ def test_findings_glue_resolved(built):
     assert "No key" not in text and "IPython.core.display" not in text
     # a glued value: the largest difference between printed eq (4) and the exact gradient
     assert re.search(r"differ by up to\s*<code[^>]*><span[^>]*>\d+\.\d+</span>", text)
+
+
+@pytest.mark.slow
+def test_reproducing_shows_the_compute_of_the_runs(built):
+    """The compute table is filled whatever the page order (it reads, or makes, Table 1's runs)."""
+    text = (built / "book" / "reproducing.html").read_text(encoding="utf-8")
+    assert "<td>TD3-BC</td>" in text and "<td>ZNSAC-BC</td>" in text

@@ -676,12 +676,15 @@ def source_text(runs: Runs) -> str:
 
 def all_records(results_dir: str | os.PathLike = DEFAULT_RESULTS, preset: str | None = None
                 ) -> tuple[str, list[results.RunRecord]]:
-    """Every finished run under ``results_dir`` (``"study"``), or, if there is none, every finished
-    run of the smoke set of ``preset`` made so far (``"smoke"``)."""
+    """Every finished run under ``results_dir`` (``"study"``); if there is none, the smoke runs of
+    Table 1 (``"smoke"``, made here if the build has not made them yet: the same runs the Table 1
+    notebook uses, so nothing is trained twice and the answer does not depend on page order)."""
     recs = _finished([repo_path(results_dir)])
     if recs:
         return "study", recs
-    return "smoke", _finished([smoke_dir(smoke_preset(preset)) / "runs"])
+    runs = get_runs([algo_variant(a) for a in ("td3_bc", "sac_bc", "znsac_bc")], dataset=None, rhos=[2.5],
+                    results_dir=results_dir, preset=preset)
+    return runs.source, runs.records
 
 
 def compute_table(records: Sequence[results.RunRecord]) -> pd.DataFrame:
