@@ -34,6 +34,7 @@ sphinx:
       - [py:class, '.*\s.*']
       - [py:class, '(numpy|np|pathlib|collections\.abc|torch|nn|pandas|pd|typing|os|h5py|gym|gymnasium|argparse|dataclasses)\..*']
       - [py:class, '(Tensor|Path|Any|Callable|Sequence|Iterable|Mapping|NamedTuple|Generator|Coefficient|Config|RunRecord|TrainingData|Batch|ActFn)']
+      - [py:class, 'NOTES']   # napoleon reads znsac.sweep.GROUP_SIZE's "(NOTES: ...)" comment as a type
       - [py:exc, '(ConfigError|DataError|RunError|ZnsacError)']
 html:
   use_repository_button: false
