@@ -186,7 +186,7 @@ def first_head(critic: TwinCritic, obs: Tensor, action: Tensor) -> Tensor:
     for i, layer in enumerate(layers):
         x = torch.baddbmm(layer.bias[::critic.heads], x, layer.weight[::critic.heads])
         if i < len(layers) - 1:
-            x = torch.relu(x)
+            x = x.relu_()  # in place, as StackedMLP.forward
     return x.to(layers[-1].weight.dtype).squeeze(-1)
 
 

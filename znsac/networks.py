@@ -76,10 +76,14 @@ class StackedMLP(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
             x = layer(x)
-            if i < len(self.layers) - 1:
-                x = torch.relu(x)
+            if i < last:
+                # In place: the layer's fresh output is needed by nothing else (baddbmm's backward
+                # keeps its inputs, not its output), and relu's backward reads only its result.
+                # Same numbers as torch.relu, one (K, B, hidden) allocation and pass fewer per layer.
+                x = x.relu_()
         return x.to(self.layers[-1].weight.dtype)
 
 
