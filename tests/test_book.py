@@ -131,3 +131,11 @@ def test_reproducing_shows_the_compute_of_the_runs(built):
     """The compute table is filled whatever the page order (it reads, or makes, Table 1's runs)."""
     text = (built / "book" / "reproducing.html").read_text(encoding="utf-8")
     assert "<td>TD3-BC</td>" in text and "<td>ZNSAC-BC</td>" in text
+
+
+def test_every_module_is_on_the_api_page():
+    """As rlax's docs: a module of the library missing from the API reference fails the tests."""
+    api = (REPO / "book" / "api.md").read_text()
+    modules = sorted(p.stem for p in (REPO / "znsac").glob("*.py") if p.stem != "__init__")
+    missing = [m for m in modules if f".. automodule:: znsac.{m}\n" not in api]
+    assert not missing, f"add to book/api.md: {', '.join('znsac.' + m for m in missing)}"
