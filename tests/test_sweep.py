@@ -156,19 +156,40 @@ def test_status_of_states_and_compute_left(tmp_path):
     assert not sweep.is_running(running)
 
 
+def test_compute_left_uses_the_measured_speed_of_long_attempts(tmp_path):
+    runs = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium", algos="sac_bc", seeds="0-2")
+    sweep.write_manifest(runs, "table1", "reduced")
+    measured, short = runs[0].out, runs[1].out
+    for out, steps, rate in ((measured, 100_000, 0.02), (short, 300, 1.0)):
+        out.mkdir(parents=True)
+        results.atomic_write_json(out / results.CONFIG_FILE, {"config": runs[0].config.to_dict()})
+        results.atomic_write_json(out / results.DONE_FILE, {"status": "done", "steps": steps})
+        sweep._append_attempt(out, {"event": "end", "status": "done", "steps_trained": steps, "core_s_per_step": rate})
+    rates = sweep.measured_rates(tmp_path)
+    assert list(rates.values()) == [0.02]  # the 300-step attempt is no measure of speed
+    assert sweep.core_s_per_step(runs[2].config, rates) == (0.02, "measured")
+    assert sweep.core_s_per_step(runs[2].config) == (sweep.DEFAULT_CORE_S_PER_STEP["sac_bc"], "default")
+    (st,) = sweep.sweep_status(tmp_path)
+    assert st.rate_source == "measured" and st.cpu_hours_left == pytest.approx(0.02 * 100_000 / 3600)
+
+
 # --------------------------------------------------------------------------- failures
 
 
 def test_a_failed_run_is_reported_retried_once_and_does_not_stop_the_rest(tmp_path, data_dir):
-    runs = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-random", algos="td3_bc", seeds="0,1",
-                        data_dir=data_dir, overrides={"hidden": 32, "batch_size": 64, "steps": 60, "eval_every": 0})
-    bad, good = runs
+    runs = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-random,walker2d-medium", algos="td3_bc",
+                        seeds="0,1", data_dir=data_dir,
+                        overrides={"hidden": 32, "batch_size": 64, "steps": 60, "eval_every": 0})
+    bad, good, *no_data = runs  # walker2d-medium: no such file in data_dir
     bad.out.mkdir(parents=True)  # the directory of another run: train_many refuses it, every time
     results.atomic_write_json(bad.out / results.CONFIG_FILE, {"config": bad.config.replace(rho=5.0).to_dict()})
     logs = []
     report = sweep.run_sweep(runs, backend="local", workers=1, grid="table1", budget="smoke", log=logs.append)
-    assert report.done == [good.name] and list(report.failed) == [bad.name]
+    assert report.done == [good.name] and sorted(report.failed) == sorted([bad.name, *(r.name for r in no_data)])
     assert "another config" in report.failed[bad.name] and not report.ok
+    for r in no_data:  # reported, never trained
+        assert "no such file" in report.failed[r.name] and not sweep.read_attempts(r.out)
+        assert "no such file" in json.loads((r.out / sweep.ERROR_FILE).read_text())["error"]
     assert results.read_run(good.out).status == "done" and not (good.out / sweep.ERROR_FILE).exists()
     ends = [a for a in sweep.read_attempts(bad.out) if a["event"] == "end"]
     assert [a["status"] for a in ends] == ["failed", "failed"]  # the group's try, then one retry alone
@@ -177,7 +198,7 @@ def test_a_failed_run_is_reported_retried_once_and_does_not_stop_the_rest(tmp_pa
     assert json.loads((bad.out / sweep.ERROR_FILE).read_text())["attempt"] == 2
     assert sum("retrying alone" in line for line in logs) == 2  # both runs of the failed group
     (st,) = sweep.sweep_status(tmp_path)
-    assert st.counts()["failed"] == 1 and st.counts()["done"] == 1
+    assert st.counts()["failed"] == 3 and st.counts()["done"] == 1
 
 
 # --------------------------------------------------------------------------- kill and resume

@@ -171,8 +171,13 @@ def _cmd_sweep(ns) -> int:
             print(r.out)
         print(f"{len(runs)} runs, about {secs / 3600:,.1f} CPU-hours")
         return 0
-    report = sweep.run_sweep(runs, backend=ns.backend, workers=ns.workers, address=ns.address,
-                             group_size=ns.group_size, grid=ns.target, budget=ns.budget)
+    try:
+        report = sweep.run_sweep(runs, backend=ns.backend, workers=ns.workers, address=ns.address,
+                                 group_size=ns.group_size, grid=ns.target, budget=ns.budget)
+    except KeyboardInterrupt:
+        print("znsac sweep: interrupted; the same command resumes the sweep (finished runs are kept, the others "
+              "resume from their last checkpoints)", file=sys.stderr)
+        return 130
     print(f"znsac sweep: {ns.target} --budget {ns.budget}: {len(report.skipped) + len(report.done)} done, "
           f"{len(report.diverged)} diverged, {len(report.failed)} failed, {len(report.busy)} held elsewhere, "
           f"of {report.total} runs ({report.wall_s:.1f} s)")

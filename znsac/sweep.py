@@ -303,6 +303,8 @@ def expand(grid: str | Grid, budget: str | Budget, results: str | os.PathLike, *
 DEFAULT_CORE_S_PER_STEP: dict[str, float] = {"td3_bc": 0.0058, "sac_bc": 0.0096, "znsac_bc": 0.0096,
                                              "iql": 0.0081, "bcq": 0.038}
 _FALLBACK_CORE_S_PER_STEP = 0.0060
+#: Attempts shorter than this are not a measure of speed (start-up and evaluations dominate them).
+MIN_MEASURED_STEPS = 5_000
 
 
 def _rate_key(config: dict) -> tuple:
@@ -311,7 +313,9 @@ def _rate_key(config: dict) -> tuple:
 
 def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike]) -> dict[tuple, float]:
     """Median core-seconds per run-step of the finished attempts under ``roots``, by (algo, hidden,
-    depth, batch size, precision), from the attempt logs' ``end`` lines."""
+    depth, batch size, precision), from the attempt logs' ``end`` lines: the wall-clock time of the
+    attempt's process over the run-steps it trained (each process has one core). Attempts of fewer
+    than ``MIN_MEASURED_STEPS`` steps are left out."""
     import statistics
 
     if isinstance(roots, (str, os.PathLike)):
@@ -331,7 +335,8 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike]) -> di
                 continue
             for rec in read_attempts(log.parent):
                 rate = rec.get("core_s_per_step")
-                if rec.get("event") == "end" and rec.get("status") == "done" and rate and rec.get("steps_trained", 0) >= 100:
+                long_enough = rec.get("steps_trained", 0) >= MIN_MEASURED_STEPS
+                if rec.get("event") == "end" and rec.get("status") == "done" and rate and long_enough:
                     by_key.setdefault(_rate_key(config), []).append(float(rate))
     return {k: statistics.median(v) for k, v in by_key.items()}
 
@@ -610,7 +615,10 @@ def run_group(payload: dict) -> list[dict]:
 def _worker_main(conn) -> None:
     """A local worker process: dies with its parent, one torch thread, trains the groups it is sent
     until it is sent None (one process for many groups: torch's imports cost seconds)."""
+    import signal
+
     _die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's: it stops the workers
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 
@@ -824,6 +832,7 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
     Returns:
       A SweepReport; failures are in it (and in each run's sweep_error.json), never raised.
     """
+    from znsac.data import find_dataset
     from znsac.train import resolve_dataset
 
     if backend not in ("local", "ray"):
@@ -846,12 +855,13 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
         report.wall_s = time.perf_counter() - t0
         return report
 
-    # Datasets: made (ours) or found once, here, before any worker needs them.
+    # Datasets: found, or made (ours, by name) once, here, before any worker needs them. A file
+    # path (--data-dir) must exist: it is never made somewhere else.
     files: dict[str, Path] = {}
     bad: dict[str, str] = {}
     for ds in dict.fromkeys(r.config.dataset for r in todo):
         try:
-            files[ds] = resolve_dataset(ds)
+            files[ds] = find_dataset(ds) if len(Path(ds).parts) > 1 else resolve_dataset(ds)
         except Exception as err:  # noqa: BLE001 -- the runs on it fail, the rest go on
             bad[ds] = f"{type(err).__name__}: {err}"
     for r in [r for r in todo if r.config.dataset in bad]:
@@ -859,6 +869,9 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
         _write_error(r.out, 1, bad[r.config.dataset])
         log(f"znsac sweep: FAILED {r.name}: {bad[r.config.dataset]}")
     todo = [r for r in todo if r.config.dataset not in bad]
+    if not todo:
+        report.wall_s = time.perf_counter() - t0
+        return report
 
     starts = {r.name: checkpoint_step(r.out) for r in todo}
     groups = group_runs(todo, group_size, workers, starts)
