@@ -43,6 +43,7 @@ import json
 import math
 import os
 import socket
+import sys
 import time
 import traceback
 import uuid
@@ -629,8 +630,13 @@ def _worker_main(conn) -> None:
         except EOFError:
             return
         if payload is None:
-            return
+            break
         conn.send(run_group(payload))
+    # Every record is written and synced, the results sent: skip the interpreter's teardown, which
+    # took seconds per worker (torch, MuJoCo).
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def _die_with_parent() -> None:
