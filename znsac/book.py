@@ -688,13 +688,15 @@ def all_records(results_dir: str | os.PathLike = DEFAULT_RESULTS, preset: str | 
 
 
 def compute_table(records: Sequence[results.RunRecord]) -> pd.DataFrame:
-    """What the runs cost, per algorithm: runs, gradient steps, wall-clock time (training with its
-    evaluations, as each run's ``done.json`` records it) and seconds per 1,000 steps, and the device."""
+    """What the runs cost, per algorithm: runs, gradient steps, process time (training with its
+    evaluations, as each run's ``done.json`` records it, divided by the number of runs that shared
+    its process, ``stacked_runs``) and seconds per 1,000 steps, and the device."""
     rows = []
     for r in records:
         done = r.done or {}
+        share = max(int(done.get("stacked_runs", 1)), 1)
         rows.append({"algo": r.config["algo"], "steps": int(done.get("steps", r.config["steps"])),
-                     "wall_s": float(done.get("wall_s", float("nan"))), "device": r.meta.get("device", "?")})
+                     "wall_s": float(done.get("wall_s", float("nan"))) / share, "device": r.meta.get("device", "?")})
     df = pd.DataFrame(rows)
     if df.empty:
         return pd.DataFrame(columns=["algorithm", "runs", "steps", "wall-clock hours", "s per 1k steps", "device"])

@@ -110,6 +110,7 @@ class Case:
     expect: str
 
 
+#: Every bad input the project answers with a one-line error (exit status 2 from the command line).
 CATALOGUE: tuple[Case, ...] = (
     Case("not_hdf5", "a text file with an .hdf5 name", _not_hdf5, "not an HDF5 file"),
     Case("truncated", "an HDF5 file cut in half", _truncated, "hopper_medium-v2.hdf5"),

@@ -8,7 +8,9 @@ A run directory holds:
   D4RL's reference returns), return_0 .. return_{E-1}.
 - ``metrics.csv``: the agent's metrics every ``log_every`` steps, the Section-4 diagnostics on
   their own rows (``diagnostics`` = 1).
-- ``done.json``: written last; ``status`` is ``done`` or ``diverged``, with the run's score.
+- ``done.json``: written last; ``status`` is ``done`` or ``diverged``, with the run's score,
+  ``wall_s``, ``steps_per_s`` and ``stacked_runs`` (how many runs shared its process, so that
+  ``wall_s / stacked_runs`` is its share of the machine).
 - ``checkpoint.pt``: while the run is unfinished (not part of the committed record).
 
 Every file is written atomically (a temporary file in the same directory, then ``os.replace``), so

@@ -291,9 +291,10 @@ class _Run:
         results.atomic_write_text(self.out / results.EVALS_FILE, results.rows_to_csv(self.evals))
         results.atomic_write_text(self.out / results.METRICS_FILE, results.rows_to_csv(self.metrics))
 
-    def finish(self, status: str, step: int, wall_s: float, steps_per_s: float) -> None:
+    def finish(self, status: str, step: int, wall_s: float, steps_per_s: float, stacked_runs: int) -> None:
         self.write_tables()
         done = {"status": status, "steps": step, "wall_s": wall_s, "steps_per_s": steps_per_s,
+                "stacked_runs": stacked_runs,
                 "score": results.run_score(_frame(self.evals), self.config.final_evals)}
         if self.diverged:
             done["diverged_at"], done["diverged_loss"] = self.diverged
@@ -413,7 +414,8 @@ def _train_group(runs: list[_Run], datas: list[TrainingData], start: int, device
                 j = int(np.argmin(np.where(bad[k] >= 0, bad[k], np.iinfo(np.int64).max)))
                 r.diverged = (int(bad[k, j]), WATCHED[j])
                 active[k] = False
-                r.finish("diverged", int(bad[k, j]), wall(r), (step - start) / max(time.perf_counter() - t0, 1e-9))
+                r.finish("diverged", int(bad[k, j]), wall(r), (step - start) / max(time.perf_counter() - t0, 1e-9),
+                         k_runs)
                 msg = (f"znsac: {r.out}: non-finite {WATCHED[j]} at step {bad[k, j]}; run stopped and marked "
                        f"diverged, last good checkpoint kept")
                 (bar.write if bar else print)(msg)
@@ -467,7 +469,7 @@ def _train_group(runs: list[_Run], datas: list[TrainingData], start: int, device
         elapsed = max(time.perf_counter() - t0, 1e-9)
         for k, r in enumerate(runs):
             if active[k]:
-                r.finish("done", step, wall(r), (step - start) / elapsed)
+                r.finish("done", step, wall(r), (step - start) / elapsed, k_runs)
     finally:
         if bar is not None:
             bar.close()
