@@ -484,6 +484,7 @@ def bench_generation(args, report: dict) -> list[dict]:
         top = ", ".join(f"{k} {100 * v:.0f}%" for k, v in list(shares.items())[:5])
         rows.append({"figure": f"dataset generation {env} (generate.collect, {lanes} lanes, sampled SAC actions)",
                      "value": simulated / s, "unit": "transitions/s", "target": TARGETS["generation_transitions_per_s"],
+                     "raw_steps_per_s": raw,
                      "note": f"{simulated} transitions simulated in {s:.1f} s ({kept} kept: whole episodes up to size); "
                              f"one env's raw physics here: {raw:.0f} steps/s; cProfile of collect ({small} lanes): {top}"})
     return rows
@@ -610,15 +611,22 @@ def obstacle_notes(step_rows: list[dict], fig_rows: list[dict], report: dict) ->
                          "per the NOTES); the rest is gymnasium's Python step and one policy forward per step. "
                          "Below 3 s needs faster physics or the evaluation episodes spread over processes.")
         elif f["figure"].startswith("dataset generation"):
-            notes.append(f"{f['figure']}: {f['note']}. With 10k transitions/s the whole budget of a step is 100 us, "
-                         "which one env's physics alone may exceed; reaching it needs several processes (episodes "
-                         "are seeded one by one, so they can be split) or batched stepping in C (mujoco.rollout) "
-                         "with gymnasium's observation and reward rebuilt outside it: changes to znsac.generate.")
+            raw = f.get("raw_steps_per_s")
+            physics = (f"; one env's physics alone takes {1e6 / raw:.0f} us of it here, collect runs at "
+                       f"{100 * f['value'] / raw:.0f}% of that raw rate") if raw else ""
+            notes.append(f"{f['figure']}: {f['note']}. At 10k transitions/s the whole budget of a step is 100 us"
+                         f"{physics}. Reaching it needs several processes (episodes are seeded one by one, so they "
+                         "can be split) or batched stepping in C (mujoco.rollout) with gymnasium's observation and "
+                         "reward rebuilt outside it, and less per-lane Python in collect: changes to znsac.generate.")
         elif f["figure"].startswith("load"):
-            notes.append(f"{f['figure']}: {f['note']}. Nearly all of it is zlib inflate inside h5py, on one "
-                         "thread (random floats barely compress, real ones little more); what would help is in "
-                         "znsac.data: not reading infos/* when training, or writing with a cheaper filter (lzf, or "
-                         "gzip level 1 with shuffle), or uncompressed.")
+            parts = report.get("loading_breakdown_s", {})
+            inflate = sum(v for k, v in parts.items() if k.startswith("h5py"))
+            infos = next((v for k, v in parts.items() if "infos" in k), math.nan)
+            notes.append(f"{f['figure']}: {f['note']}. h5py's gzip inflate, on one thread, is about "
+                         f"{100 * inflate / f['value']:.0f}% of the time (infos/*, which training does not use, "
+                         f"{100 * infos / f['value']:.0f}%), to_transitions' masked copies most of the rest. What "
+                         "would help is in znsac.data: not reading infos/* when training, writing with a cheaper "
+                         "filter (lzf, or gzip level 1 with shuffle) or none, and fewer copies in to_transitions.")
     return notes
 
 
@@ -671,7 +679,18 @@ def main(argv=None) -> dict:
     ap.add_argument("--quick", action="store_true", help="two algorithm/shape groups, K = 1 and 8")
     ap.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)  # the smoke test's seconds-long run
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--render", type=Path, metavar="BENCH_JSON",
+                    help="measure nothing: print the table (and rewrite table.txt) of a stored bench.json")
     args = ap.parse_args(argv)
+    if args.render is not None:
+        report = json.loads(args.render.read_text())
+        report["targets"] = targets_summary(report["steps"], report["figures"])
+        report["notes"] = obstacle_notes(report["steps"], report["figures"], report)
+        table = format_table(report["steps"], report["figures"], report)
+        print(table)
+        args.render.write_text(json.dumps(report, indent=1, default=float) + "\n")
+        (args.render.parent / "table.txt").write_text(table + "\n")
+        return report
     torch.set_num_threads(args.threads)
     sections = set(args.sections.split(","))
     t0 = time.perf_counter()
@@ -717,7 +736,8 @@ def main(argv=None) -> dict:
                 w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
     if fig_rows:
         with open(out / "figures.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=["figure", "value", "unit", "target", "note", "load"], lineterminator="\n")
+            w = csv.DictWriter(fh, fieldnames=["figure", "value", "unit", "target", "note", "load"], lineterminator="\n",
+                               extrasaction="ignore")
             w.writeheader()
             for r in fig_rows:
                 w.writerow({**r, "value": round(r["value"], 4), "load": " ".join(map(str, r["load"]))})

@@ -109,6 +109,8 @@ def test_tiny_run_writes_every_output(tmp_path):
     assert len(table) == len(rows) and float(table[0]["speedup"]) == pytest.approx(rows[0]["speedup"], abs=1e-4)
     text = (tmp_path / "table.txt").read_text()
     assert "speedup" in text and "td3_bc" in text and "Targets" not in text  # no K = 8 rows, no targets
+    rendered = bench.main(["--render", str(tmp_path / "bench.json")])  # re-render, measuring nothing
+    assert rendered["steps"] == stored["steps"] and (tmp_path / "table.txt").read_text() == text
 
 
 def test_targets_summary_reads_k8_rows_and_figures():
