@@ -71,3 +71,14 @@ def test_bad_parameters_exit_2(argv, message, capsys):
     assert main(["train", *argv, "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]
+
+
+def test_notebook_parameters_checked_against_the_notebook():
+    from znsac.cli import check_notebook_parameters, notebook_path
+
+    declared = check_notebook_parameters(notebook_path("ablation"), ["rho", "steps", "seeds"])
+    assert {"rho", "dataset", "algos", "steps", "seeds", "eval_every", "results_dir"} <= set(declared)
+    with pytest.raises(ConfigError, match="rhoo: not a parameter of ablation.ipynb"):
+        check_notebook_parameters(notebook_path("ablation"), ["rho", "rhoo"])
+    with pytest.raises(ConfigError, match="notebook: 'ablaton' not found"):
+        notebook_path("ablaton")

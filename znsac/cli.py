@@ -186,6 +186,48 @@ def _cmd_sweep(ns) -> int:
     return 0 if report.ok else 1
 
 
+def notebook_path(name: str) -> Path:
+    """``ablation`` or ``notebooks/ablation.ipynb`` -> the notebook's path (ConfigError if none)."""
+    path = Path(name)
+    if not path.suffix:
+        path = Path(__file__).resolve().parents[1] / "notebooks" / f"{name}.ipynb"
+    if not path.is_file():
+        known = sorted(p.stem for p in (Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+        raise ConfigError(f"notebook: {name!r} not found; the notebooks are {', '.join(known)}")
+    return path
+
+
+def check_notebook_parameters(path: Path, names) -> dict:
+    """The declared parameters of a notebook; ConfigError naming any of ``names`` it does not declare
+    (papermill itself only warns and runs on)."""
+    import papermill
+
+    declared = papermill.inspect_notebook(str(path))
+    unknown = [n for n in names if n not in declared]
+    if unknown:
+        raise ConfigError(f"{', '.join(unknown)}: not a parameter of {path.name} (its parameters: "
+                          f"{', '.join(declared)})")
+    return declared
+
+
+def _cmd_notebook(ns) -> int:
+    import papermill
+    import yaml
+
+    path = notebook_path(ns.notebook)
+    params = {}
+    for key, text in ns.p or []:
+        params[key] = yaml.safe_load(text)  # numbers, lists and booleans as papermill's -p reads them
+    for key, text in ns.r or []:
+        params[key] = text
+    check_notebook_parameters(path, params)
+    Path(ns.output).parent.mkdir(parents=True, exist_ok=True)
+    papermill.execute_notebook(str(path), ns.output, parameters=params, kernel_name="python3",
+                               cwd=str(path.parent), progress_bar=False)
+    print(ns.output)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="znsac", description="ZNSAC-BC reproducibility study: train offline-RL agents, make and inspect datasets.")
@@ -246,6 +288,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="another run config field for every run (repeatable), e.g. --set device=cuda")
     p.add_argument("--dry-run", action="store_true", help="print the run directories and the compute, train nothing")
     p.set_defaults(func=_cmd_sweep)
+    q = sub.add_parser("notebook", help="run a notebook with papermill, checking its parameters first")
+    q.add_argument("notebook", help="ablation, rho_sweep, gradient_sign, table1, figure2, or a path")
+    q.add_argument("output", help="where the executed notebook goes (e.g. _build/papermill/ablation.ipynb)")
+    q.add_argument("-p", nargs=2, action="append", metavar=("NAME", "VALUE"), help="a parameter (parsed as YAML)")
+    q.add_argument("-r", nargs=2, action="append", metavar=("NAME", "VALUE"), help="a raw string parameter")
+    q.set_defaults(func=_cmd_notebook)
     return parser
 
 

@@ -140,6 +140,9 @@ CATALOGUE: tuple[Case, ...] = (
     Case("zero_steps", "--steps 0", _train_case("--steps", "0", dataset=False), "steps: must be an integer >= 1"),
     Case("negative_eval", "--eval-every -5", _train_case("--eval-every", "-5", dataset=False),
          "eval_every: must be an integer >= 0"),
+    Case("notebook_param", "znsac notebook ablation -p rhoo 2.5 (a misspelt papermill parameter)",
+         lambda tmp: (["notebook", "ablation", str(tmp / "out.ipynb"), "-p", "rhoo", "2.5"], {}),
+         "rhoo: not a parameter of ablation.ipynb"),
     Case("bad_bool", "--normalize-states False-ish", _train_case("--normalize-states", "False-ish", dataset=False),
          "normalize_states: cannot read"),
 )
