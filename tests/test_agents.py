@@ -23,7 +23,7 @@ from znsac.errors import ConfigError
 
 torch.set_num_threads(1)
 
-OBS, ACT = 4, 2
+from agent_batches import ACT, OBS, agent_batch, random_batch  # noqa: E402
 ALGOS = ("td3_bc", "sac_bc", "znsac_bc", "sac")
 OFFLINE = ("td3_bc", "sac_bc", "znsac_bc")
 
@@ -33,22 +33,6 @@ OFFLINE = ("td3_bc", "sac_bc", "znsac_bc")
 
 def small(algo: str, **kw) -> Config:
     return Config(algo=algo, hidden=kw.pop("hidden", 32), **kw)
-
-
-def random_batch(k: int, b: int = 32, seed: int = 0) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-    return Batch(
-        obs=torch.randn(k, b, OBS, generator=g),
-        action=torch.rand(k, b, ACT, generator=g) * 2 - 1,
-        reward=torch.randn(k, b, generator=g),
-        next_obs=torch.randn(k, b, OBS, generator=g),
-        done=(torch.rand(k, b, generator=g) < 0.3).float(),
-    )
-
-
-def agent_batch(batch: Batch, k: int) -> Batch:
-    """Agent k's slice of a stacked batch, as a K = 1 batch."""
-    return Batch(*(x[k:k + 1] for x in batch))
 
 
 class Dataset:

@@ -26,7 +26,7 @@ from znsac.networks import ConditionalVAE, GaussianActor, PerturbationActor, Val
 
 torch.set_num_threads(1)
 
-OBS, ACT = 4, 2
+from agent_batches import ACT, OBS, agent_batch, random_batch  # noqa: E402
 BASELINES = ("iql", "bcq")
 SMALL_NETS = {"iql": dict(hidden=32), "bcq": dict(bcq_hidden1=32, bcq_hidden2=24, vae_hidden=32)}
 
@@ -37,21 +37,6 @@ def t(x):
 
 def small(algo: str, **kw) -> Config:
     return Config(algo=algo, **{**SMALL_NETS[algo], **kw})
-
-
-def random_batch(k: int, b: int = 32, seed: int = 0) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-    return Batch(
-        obs=torch.randn(k, b, OBS, generator=g),
-        action=torch.rand(k, b, ACT, generator=g) * 2 - 1,
-        reward=torch.randn(k, b, generator=g),
-        next_obs=torch.randn(k, b, OBS, generator=g),
-        done=(torch.rand(k, b, generator=g) < 0.3).float(),
-    )
-
-
-def agent_batch(batch: Batch, k: int) -> Batch:
-    return Batch(*(x[k:k + 1] for x in batch))
 
 
 MODULES = {"iql": ("actor", "critic", "value", "critic_target"),
