@@ -156,6 +156,41 @@ def test_status_of_states_and_compute_left(tmp_path):
     assert not sweep.is_running(running)
 
 
+def test_process_gone_sees_a_running_a_zombie_and_a_reaped_process():
+    assert not sweep._process_gone(os.getpid())
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    deadline = time.monotonic() + 30
+    while not sweep._process_gone(child.pid):  # exited, not yet reaped: a zombie counts as gone
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    assert child.poll() == 0 and sweep._process_gone(child.pid)
+
+
+def test_a_ray_worker_on_the_drivers_machine_exits_when_the_driver_dies(tmp_path):
+    # the watcher of a Ray task (run here in a plain process, Ray aside): its driver dies, it exits 1
+    driver = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    code = ("import time, socket; from znsac import sweep; "
+            f"sweep._watch_driver({{'pid': {driver.pid}, 'host': socket.gethostname()}}, every=0.01); "
+            "time.sleep(60)")
+    worker = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        time.sleep(1.0)
+        assert worker.poll() is None  # the driver lives: the worker works on
+        driver.kill()
+        driver.wait()
+        assert worker.wait(timeout=10) == 1
+    finally:
+        driver.kill()
+        worker.kill()
+    other = subprocess.Popen([sys.executable, "-c", code.replace("socket.gethostname()", "'another-host'")])
+    try:  # a driver on another machine: Ray's business, no watcher
+        time.sleep(0.5)
+        assert other.poll() is None
+    finally:
+        other.kill()
+        other.wait()
+
+
 def test_compute_left_uses_the_measured_speed_of_long_attempts(tmp_path):
     runs = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium", algos="sac_bc", seeds="0-2")
     sweep.write_manifest(runs, "table1", "reduced")

@@ -652,10 +652,45 @@ def _die_with_parent() -> None:
             os._exit(1)
 
 
+def _process_gone(pid: int) -> bool:
+    """True when process ``pid`` no longer runs here (gone, or a zombie waiting to be reaped)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except (OSError, IndexError):
+        return True
+
+
+_WATCHED: set[int] = set()
+
+
+def _watch_driver(driver: dict, every: float = 0.1) -> None:
+    """A Ray worker on the driver's own machine: exit at once when the driver dies.
+
+    Ray stops a dead driver's tasks on its own, but only once it notices, and a short run can finish
+    (and delete its checkpoint) in that time; a killed sweep should stop where it was, like the local
+    backend's workers (``_die_with_parent``). Workers on other machines rely on Ray alone.
+    """
+    import threading
+
+    if driver.get("host") != socket.gethostname() or not os.path.isdir("/proc") or driver["pid"] in _WATCHED:
+        return
+    _WATCHED.add(driver["pid"])  # a Ray worker process runs many tasks: one watcher each driver
+
+    def watch() -> None:
+        while not _process_gone(driver["pid"]):
+            time.sleep(every)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="znsac-driver-watch", daemon=True).start()
+
+
 def _ray_run_group(payload: dict) -> list[dict]:
     import torch
 
     torch.set_num_threads(1)
+    if payload.get("driver"):
+        _watch_driver(payload["driver"])
     return run_group(payload)
 
 
@@ -762,11 +797,12 @@ class _RayBackend:
         log(f"znsac sweep: Ray cluster with {res.get('CPU', 0):g} CPUs, "
             f"{res.get('memory', 0) / 2**30:.1f} GiB for tasks")
         self.task = ray.remote(_ray_run_group)
+        self.driver = {"pid": os.getpid(), "host": socket.gethostname()}
         self.refs: dict[Any, Group] = {}
 
     def submit(self, group: Group) -> None:
         ref = self.task.options(num_cpus=1, memory=group.memory_bytes, max_retries=0,
-                                name=f"znsac:{group.runs[0].name}+{len(group.runs) - 1}").remote(group.payload(self.name))
+                                name=f"znsac:{group.runs[0].name}+{len(group.runs) - 1}").remote({**group.payload(self.name), "driver": self.driver})
         self.refs[ref] = group
 
     def pending(self) -> int:
