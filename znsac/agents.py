@@ -322,6 +322,13 @@ class Agent:
 
     # ------------------------------------------------------------------ pieces
 
+    def _cache_soft_update_params(self) -> None:
+        """The parameter lists of the soft updates (eq 14) and of `_frozen`, made once, not every step:
+        ``_{actor,critic}{,_target}_params``, None where the agent has no such network."""
+        for name in ("actor", "critic", "actor_target", "critic_target"):
+            module = getattr(self, name, None)
+            setattr(self, f"_{name}_params", list(module.parameters()) if module is not None else None)
+
     def _precision(self):
         """The context of every network forward: bf16 autocast if ``precision == "bf16"``
         (weights and optimiser states stay fp32; outputs come back fp32)."""
@@ -428,10 +435,7 @@ class TD3BCAgent(Agent):
         self.critic_target = _target_copy(self.critic)
         self.actor_opt = _adam(self.actor.parameters(), config.actor_lr)
         self.critic_opt = _adam(self.critic.parameters(), config.critic_lr)
-        self._actor_params = list(self.actor.parameters())
-        self._critic_params = list(self.critic.parameters())
-        self._actor_target_params = list(self.actor_target.parameters())
-        self._critic_target_params = list(self.critic_target.parameters())
+        self._cache_soft_update_params()
 
     def _modules(self):
         return {"actor": self.actor, "critic": self.critic, "actor_target": self.actor_target,
@@ -528,10 +532,7 @@ class SACBCAgent(Agent):
         self.actor_opt = _adam(self.actor.parameters(), config.actor_lr)
         self.critic_opt = _adam(self.critic.parameters(), config.critic_lr)
         self.alpha_opt = _adam([self.log_alpha], config.alpha_lr) if config.auto_alpha else None
-        self._actor_params = list(self.actor.parameters())
-        self._critic_params = list(self.critic.parameters())
-        self._actor_target_params = list(self.actor_target.parameters()) if self.actor_target is not None else None
-        self._critic_target_params = list(self.critic_target.parameters())
+        self._cache_soft_update_params()
         self._actor_metrics |= {name: torch.full((self.k,), math.nan, device=self.device)
                                 for name in ("entropy", "soft_q_mu", "soft_q_sigma")}
 
@@ -676,8 +677,7 @@ class IQLAgent(Agent):
         self.actor_opt = _adam(self.actor.parameters(), config.actor_lr)
         self.critic_opt = _adam(self.critic.parameters(), config.critic_lr)
         self.value_opt = _adam(self.value.parameters(), config.value_lr)
-        self._critic_params = list(self.critic.parameters())
-        self._critic_target_params = list(self.critic_target.parameters())
+        self._cache_soft_update_params()
         self._actor_metrics = {}
 
     def _modules(self):
@@ -805,10 +805,7 @@ class BCQAgent(Agent):
         self.actor_opt = _adam(self.actor.parameters(), config.actor_lr)
         self.critic_opt = _adam(self.critic.parameters(), config.critic_lr)
         self.vae_opt = _adam(self.vae.parameters(), config.vae_lr)
-        self._actor_params = list(self.actor.parameters())
-        self._critic_params = list(self.critic.parameters())
-        self._actor_target_params = list(self.actor_target.parameters())
-        self._critic_target_params = list(self.critic_target.parameters())
+        self._cache_soft_update_params()
         self.act_generators = make_generators([_baseline_seed(s, 2) for s in seeds], self.device)
         self._actor_metrics = {}
 
