@@ -23,9 +23,13 @@ import numpy as np
 import torch
 
 from znsac import results
+from znsac.agents import Batch, make_agent, merge_states, split_state
 from znsac.config import Config
 from znsac.equations import iql_reward_scale, normalize_states, state_stats, trajectory_returns
 from znsac.errors import ConfigError, DataError, RunError
+from znsac.evaluate import evaluate_policy
+from znsac.networks import make_generators
+from znsac.scores import d4rl_normalized_score
 
 #: Config fields that may differ between runs trained together in one process.
 STACKABLE_FIELDS = ("seed", "dataset", "rho")
@@ -179,16 +183,10 @@ class Sampler:
         self.datas = list(datas)
         self.batch_size = batch_size
         device = self.datas[0].obs.device
-        self.generators = []
-        for s in seeds:
-            g = torch.Generator(device=device)
-            g.manual_seed(sampler_seed(s))
-            self.generators.append(g)
+        self.generators = make_generators([sampler_seed(s) for s in seeds], device)
         self.shared = all(d is self.datas[0] for d in self.datas)
 
     def sample(self):
-        from znsac.agents import Batch
-
         b = self.batch_size
         if self.shared:
             d = self.datas[0]
@@ -212,7 +210,6 @@ class Sampler:
 
 def evaluate_agents(agent, datas: Sequence[TrainingData], seeds: Sequence[int], episodes: int) -> np.ndarray:
     """Returns ``(K, episodes)`` of deterministic-policy evaluation returns, one batched act per step."""
-    from znsac.evaluate import evaluate_policy
 
     device = datas[0].obs.device
     mean = torch.stack([d.mean for d in datas]).unsqueeze(1)
@@ -377,7 +374,6 @@ def train_many(configs: Sequence[Config], outs: Sequence[str | Path], *, progres
 
 def _train_group(runs: list[_Run], datas: list[TrainingData], start: int, device: torch.device,
                  progress: bool) -> None:
-    from znsac.agents import make_agent, merge_states, split_state
 
     cfg = runs[0].config
     seeds = [r.config.seed for r in runs]
@@ -445,7 +441,6 @@ def _train_group(runs: list[_Run], datas: list[TrainingData], start: int, device
             if evaluate:
                 live = [k for k in range(k_runs) if active[k]]
                 rets = evaluate_agents(agent, datas, seeds, cfg.eval_episodes)
-                from znsac.scores import d4rl_normalized_score
 
                 for k in live:
                     r = runs[k]
