@@ -518,7 +518,11 @@ def bench_loading(args, report: dict) -> list[dict]:
         mb = path.stat().st_size / 2**20
         D.load_d4rl(path, task="hopper")  # once, so that every timing below reads a page-cached file
         t = time.perf_counter()
-        raw = D.load_d4rl(path, task="hopper")
+        raw = D.load_d4rl(path, task="hopper")  # everything: what `znsac data info` reads
+        full_s = time.perf_counter() - t
+        del raw
+        t = time.perf_counter()  # what training reads: no infos/*, no next_observations (qlearning mode)
+        raw = D.load_d4rl(path, task="hopper", infos=False, next_observations=False)
         t1 = time.perf_counter()
         tr = D.to_transitions(raw)
         load_s, conv_s = t1 - t, time.perf_counter() - t1
@@ -539,15 +543,17 @@ def bench_loading(args, report: dict) -> list[dict]:
         runner_s = time.perf_counter() - t
         assert td.n == len(tr)
     total = load_s + conv_s
-    report["loading_breakdown_s"] = {"load_d4rl": load_s, "to_transitions": conv_s,
+    report["loading_breakdown_s"] = {"load_d4rl (training's keys)": load_s, "to_transitions": conv_s,
+                                     "load_d4rl of every key": full_s,
                                      "h5py read of the main arrays alone (timed separately)": main_s,
                                      "h5py read of infos/* alone (timed separately)": infos_s}
-    rows.append({"figure": f"load a {n // 1000}k-transition file (data.load_d4rl + to_transitions)", "value": total,
-                 "unit": "s", "target": TARGETS["load_1m_s"],
+    rows.append({"figure": f"load a {n // 1000}k-transition file for training (data.load_d4rl + to_transitions)",
+                 "value": total, "unit": "s", "target": TARGETS["load_1m_s"],
                  "note": f"{mb:.0f} MB gzip HDF5 as write_d4rl writes it (hopper, next_observations and infos), "
-                         f"page-cached, written in {write_s:.1f} s; load_d4rl {load_s:.2f} s + to_transitions "
-                         f"{conv_s:.2f} s; timed separately, h5py's read (gzip inflate) of the main arrays takes "
-                         f"{main_s:.2f} s and of infos/* {infos_s:.2f} s"})
+                         f"page-cached, written in {write_s:.1f} s; load_d4rl without infos/* and "
+                         f"next_observations, as training reads it, {load_s:.2f} s + to_transitions {conv_s:.2f} s; "
+                         f"load_d4rl of every key {full_s:.2f} s; timed separately, h5py's read (gzip inflate) of "
+                         f"the main arrays takes {main_s:.2f} s and of infos/* {infos_s:.2f} s"})
     rows.append({"figure": "runner's load_training_data of the same file", "value": runner_s, "unit": "s",
                  "target": None, "note": "train.load_training_data: the above + array hash, tensors, state normalisation"})
     return rows
@@ -620,13 +626,12 @@ def obstacle_notes(step_rows: list[dict], fig_rows: list[dict], report: dict) ->
                          "reward rebuilt outside it, and less per-lane Python in collect: changes to znsac.generate.")
         elif f["figure"].startswith("load"):
             parts = report.get("loading_breakdown_s", {})
-            inflate = sum(v for k, v in parts.items() if k.startswith("h5py"))
-            infos = next((v for k, v in parts.items() if "infos" in k), math.nan)
-            notes.append(f"{f['figure']}: {f['note']}. h5py's gzip inflate, on one thread, is about "
-                         f"{100 * inflate / f['value']:.0f}% of the time (infos/*, which training does not use, "
-                         f"{100 * infos / f['value']:.0f}%), to_transitions' masked copies most of the rest. What "
-                         "would help is in znsac.data: not reading infos/* when training, writing with a cheaper "
-                         "filter (lzf, or gzip level 1 with shuffle) or none, and fewer copies in to_transitions.")
+            share = parts.get("load_d4rl (training's keys)", math.nan) / f["value"]
+            notes.append(f"{f['figure']}: {f['note']}. Training already skips infos/* and next_observations; "
+                         f"load_d4rl is {100 * share:.0f}% of the rest, most of it h5py's one-threaded gzip inflate, "
+                         "the remainder the value checks and to_transitions' masked copies. Further gains need a "
+                         "cheaper filter than D4RL's gzip (lzf, or none) when writing, a fidelity trade-off "
+                         "against D4RL's own files that we have not made.")
     return notes
 
 

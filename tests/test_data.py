@@ -224,6 +224,17 @@ class TestLoadD4rl:
         assert raw.metadata["iteration"] == 42 and isinstance(raw.metadata["iteration"], int)
         np.testing.assert_array_equal(raw.metadata["policy/fc0/bias"], np.zeros(3))
 
+    def test_training_reads_leave_out_infos_and_next_observations(self, tiny):
+        full = data.load_d4rl(tiny)
+        lean = data.load_d4rl(tiny, infos=False, next_observations=False)
+        assert lean.infos == {} and "next_observations" not in lean.arrays
+        assert lean.metadata.keys() == full.metadata.keys() and lean.metadata["algorithm"] == "SAC"
+        a, b = data.to_transitions(full), data.to_transitions(lean)  # qlearning: the same transitions
+        for field in ("observations", "actions", "rewards", "next_observations", "dones"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+        with pytest.raises(DataError, match="mode 'stored' needs 'next_observations'"):
+            data.to_transitions(lean, mode="stored")
+
     def test_without_next_observations(self, tmp_path):
         raw = data.load_d4rl(fac.write_tiny(tmp_path / "t.hdf5", next_observations=False))
         assert "next_observations" not in raw.arrays

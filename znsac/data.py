@@ -348,8 +348,10 @@ def _read_group(group: h5py.Group, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _read_file(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, Any]]:
-    """Read the main arrays, infos/* and metadata/* of an HDF5 file (no checks on values)."""
+def _read_file(path: Path, infos: bool = True, next_observations: bool = True
+               ) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[str, Any]]:
+    """Read the main arrays, infos/* and metadata/* of an HDF5 file (no checks on values);
+    ``infos=False`` skips infos/*, ``next_observations=False`` that array."""
     label = path.name
     try:
         size = path.stat().st_size
@@ -363,12 +365,12 @@ def _read_file(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any], dict[
     try:
         with h5py.File(path, "r") as f:
             for key in MAIN_KEYS:
-                if key not in f:
+                if key not in f or (key == "next_observations" and not next_observations):
                     continue
                 if not isinstance(f[key], h5py.Dataset):
                     raise DataError(f"{label}: {key!r} is a group, expected an array")
                 arrays[key] = np.asarray(f[key][()])
-            infos = _read_group(f["infos"]) if isinstance(f.get("infos"), h5py.Group) else {}
+            infos = _read_group(f["infos"]) if infos and isinstance(f.get("infos"), h5py.Group) else {}
             metadata = (
                 _read_group(f["metadata"]) if isinstance(f.get("metadata"), h5py.Group) else {}
             )
@@ -529,7 +531,8 @@ def _check_task_dims(label: str, env: str, obs_dim: int, act_dim: int) -> None:
         )
 
 
-def load_d4rl(path_or_name: str | os.PathLike, task: str | None = None) -> RawDataset:
+def load_d4rl(path_or_name: str | os.PathLike, task: str | None = None, *, infos: bool = True,
+              next_observations: bool = True) -> RawDataset:
     """Read a D4RL-format HDF5 file and check it.
 
     Checks, each a ``DataError`` naming the file: an HDF5 file that opens and reads (an empty,
@@ -551,6 +554,10 @@ def load_d4rl(path_or_name: str | os.PathLike, task: str | None = None) -> RawDa
     Args:
       path_or_name: a file path or a dataset name (see ``find_dataset``).
       task: optional task (``"hopper"`` or ``"Hopper-v5"``), used when the file does not say.
+      infos: read ``infos/*`` (False: ``infos`` comes back empty; training needs none of it, and
+        it is a fifth of a generated file's reading time).
+      next_observations: read the stored ``next_observations`` (False: left out, as if the file
+        had none; the ``qlearning`` transitions do not use it).
 
     Returns:
       The checked ``RawDataset``.
@@ -564,7 +571,7 @@ def load_d4rl(path_or_name: str | os.PathLike, task: str | None = None) -> RawDa
         name: DatasetName | None = parse_dataset_name(path.name)
     except DataError:
         name = None
-    stored, infos, metadata = _read_file(path)
+    stored, infos, metadata = _read_file(path, infos=infos, next_observations=next_observations)
     arrays = _check_arrays(label, stored)
     env = _resolve_env(label, name, metadata, task)
     notes: list[str] = []

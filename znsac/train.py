@@ -128,7 +128,7 @@ def load_training_data(config: Config, device: torch.device | str = "cpu") -> Tr
     from znsac import data
 
     path = resolve_dataset(config.dataset)
-    raw = data.load_d4rl(path, task=config.env)
+    raw = data.load_d4rl(path, task=config.env, infos=False, next_observations=config.data_mode == "stored")
     tr = data.to_transitions(raw, mode=config.data_mode)
     env = tr.env or config.env
     if env is None:
