@@ -292,6 +292,17 @@ class TestMakeDataset:
         three, _ = gen.generate_arrays("hopper-random", size=300, seed=2, n_envs=3)
         assert array_hash(one) == array_hash(three)
 
+    @pytest.mark.parametrize("kind", ["random", "expert", "medium-expert"])
+    def test_workers_make_the_same_file(self, behaviour, datasets, tmp_path, kind):
+        # blocks of consecutive episodes in two processes: the same episodes, so the same bytes
+        two = gen.make_dataset(f"hopper-{kind}", tmp_path, size=SIZE, seed=0, progress=False,
+                               behaviour_dir=behaviour["dir"], manifest=None, n_envs=3, workers=2)
+        assert gen.sha256_file(two) == gen.sha256_file(datasets["paths"][kind])
+
+    def test_workers_must_be_positive(self):
+        with pytest.raises(ConfigError, match="workers: must be an integer >= 1, got 0"):
+            gen.collect("hopper", "random", 100, workers=0)
+
     def test_manifest_and_verify(self, behaviour, datasets):
         manifest = json.loads(datasets["manifest"].read_text())
         for kind in KINDS:
@@ -299,6 +310,8 @@ class TestMakeDataset:
             assert entry["array_hash"] == datasets["raw"][kind].metadata["array_hash"]
             assert entry["samples"] == datasets["raw"][kind].n_samples
             assert entry["file_sha256"] == gen.sha256_file(datasets["paths"][kind])
+        assert set(gen.manifest_datasets(datasets["manifest"])) == {f"znsac-hopper-{k}-v5" for k in KINDS}
+        assert gen.manifest_datasets(datasets["out"] / "no_such_manifest.json") == {}
         assert gen.verify("hopper-medium", datasets["manifest"], behaviour["dir"], progress=False)["ok"]
         bad = dict(manifest)
         bad["datasets"] = {k: dict(v) for k, v in manifest["datasets"].items()}

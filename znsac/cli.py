@@ -102,11 +102,11 @@ def _cmd_data_make(ns) -> int:
     from znsac import generate
 
     if ns.name == "all":
-        done = generate.make_all(size=ns.size)
+        done = generate.make_all(size=ns.size, workers=ns.workers)
         for key, names in done.items():
             print(f"{key}: {', '.join(names) if names else '-'}")
     else:
-        print(generate.make_dataset(ns.name, size=ns.size))
+        print(generate.make_dataset(ns.name, size=ns.size, workers=ns.workers))
     return 0
 
 
@@ -116,11 +116,15 @@ def _cmd_data_verify(ns) -> int:
     if ns.name == "all":
         from znsac.data import KINDS, TASKS
 
-        names = [f"{env}-{kind}" for env in TASKS for kind in KINDS]
+        made = generate.manifest_datasets()
+        names = [n for n in (f"znsac-{env}-{kind}-v5" for env in TASKS for kind in KINDS) if n in made]
+        missing = [n for n in (f"znsac-{env}-{kind}-v5" for env in TASKS for kind in KINDS) if n not in made]
+        if missing:
+            print(f"not in the manifest (not made yet), not verified: {', '.join(missing)}")
     else:
         names = [ns.name]
     for name in names:
-        res = generate.verify(name)
+        res = generate.verify(name, workers=ns.workers)
         print(f"{res['name']}: hash {res['array_hash'][:12]} matches the manifest")
     return 0
 
@@ -251,9 +255,12 @@ def build_parser() -> argparse.ArgumentParser:
     q = dsub.add_parser("make", help="make one of our datasets (or all twenty) from the committed behaviour policies")
     q.add_argument("name", help="e.g. hopper-medium, or all")
     q.add_argument("--size", type=int, default=1_000_000, help="samples per dataset (default 1M)")
+    q.add_argument("--workers", type=int, default=1, help="collection processes, e.g. one per core (the arrays "
+                   "do not depend on it; default 1)")
     q.set_defaults(func=_cmd_data_make)
     q = dsub.add_parser("verify", help="regenerate a dataset and compare its hash with the manifest")
-    q.add_argument("name", help="e.g. hopper-medium, or all")
+    q.add_argument("name", help="e.g. hopper-medium, or all (every dataset the manifest holds)")
+    q.add_argument("--workers", type=int, default=1, help="collection processes (default 1)")
     q.set_defaults(func=_cmd_data_verify)
     q = dsub.add_parser("behaviour", help="train a behaviour policy with online SAC (resumable)")
     q.add_argument("task", help="hopper, halfcheetah, walker2d or ant")

@@ -39,6 +39,7 @@ Choices where D4RL is silent or differs (each also in the docstrings below):
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
@@ -208,15 +209,20 @@ def load_policy(path: str | os.PathLike) -> TanhGaussianActor:
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-        n_layers = sum(1 for k in arrays if k.endswith(".weight"))
-        weights = [arrays[f"net.layers.{i}.weight"] for i in range(n_layers)]
-        obs_dim, act_dim = weights[0].shape[1], weights[-1].shape[2] // 2
-        hidden = tuple(int(w.shape[2]) for w in weights[:-1])
-        actor = TanhGaussianActor(make_generators([0]), obs_dim, act_dim, hidden=hidden,
-                                  max_action=float(arrays["max_action"]))
-        actor.load_state_dict({k: torch.from_numpy(v) for k, v in arrays.items() if k != "max_action"})
-    except (KeyError, ValueError, OSError, RuntimeError, zipfile.BadZipFile) as err:
+        return _policy_from_arrays(arrays)
+    except (KeyError, ValueError, OSError, RuntimeError, IndexError, zipfile.BadZipFile) as err:
         raise DataError(f"{path}: not a policy file written by save_policy ({err})") from err
+
+
+def _policy_from_arrays(arrays: Mapping[str, np.ndarray]) -> TanhGaussianActor:
+    """``save_policy``'s arrays as a ``K = 1`` actor in eval mode."""
+    n_layers = sum(1 for k in arrays if k.endswith(".weight"))
+    weights = [arrays[f"net.layers.{i}.weight"] for i in range(n_layers)]
+    obs_dim, act_dim = weights[0].shape[1], weights[-1].shape[2] // 2
+    hidden = tuple(int(w.shape[2]) for w in weights[:-1])
+    actor = TanhGaussianActor(make_generators([0]), obs_dim, act_dim, hidden=hidden,
+                              max_action=float(arrays["max_action"]))
+    actor.load_state_dict({k: torch.from_numpy(np.asarray(v)) for k, v in arrays.items() if k != "max_action"})
     actor.eval()
     return actor
 
@@ -832,70 +838,57 @@ class _Episode:
     length: int
 
 
-def collect(task: str, kind: str, size: int, seed: int = 0, actor: TanhGaussianActor | None = None,
-            n_envs: int = 32, env_kwargs: dict[str, Any] | None = None,
-            progress: bool = False) -> dict[str, np.ndarray]:
-    """Collect whole episodes with a policy (or uniform random actions) over lockstep envs.
+class _Lanes:
+    """``n_envs`` lockstep lanes that run numbered dataset episodes (one process's simulator state).
 
-    Episode ``j`` resets with ``dataset_episode_seeds(kind, seed, j)``'s seed and draws its noise
-    (the Gaussian noise of a sampled action, or the uniform random action) from its own generator.
-    Lanes start episodes 0, 1, 2, ... in order and stop starting them once the steps taken reach
-    ``size``; the result is the longest prefix of episodes whose total length is at most
-    ``size``. One batched policy forward per step over all ``n_envs`` lanes (a fixed batch shape,
-    so the floating-point results do not depend on how many lanes are busy).
-
-    Args:
-      task, kind: the task key and the dataset kind (``kind`` only selects the seeds).
-      size: the most samples to keep.
-      seed: the dataset seed.
-      actor: a ``K = 1`` tanh-Gaussian policy (actions sampled, like D4RL); None: uniform actions.
-      n_envs: lockstep lanes.
-
-    Returns:
-      ``observations``, ``actions``, ``rewards``, ``terminals``, ``timeouts``,
-      ``next_observations``, ``qpos``, ``qvel`` and, with an actor, ``action_log_probs``.
-
-    Raises:
-      DataError: not even one whole episode fits in ``size``.
+    ``run(first, stop, size)`` starts episodes ``first, first + 1, ...`` in order, one per free lane,
+    until ``stop`` (exclusive) or until the steps taken reach ``size``, and returns every episode
+    it started, finished, by number. An episode depends on its number only (its reset seed and
+    noise generator; one batched policy forward of a fixed ``(1, n_envs, obs_dim)`` shape per step,
+    so the floating-point result of a lane does not depend on what the other lanes hold).
     """
-    from tqdm.auto import tqdm
 
-    info = _task_info(task)
-    envs = LockstepEnvs(info.gym_id, n_envs, env_kwargs)
-    T, A, O = envs.max_steps or 1000, info.act_dim, info.obs_dim
-    nq, nv = envs.raw[0].data.qpos.size, envs.raw[0].data.qvel.size
-    lane = {"observations": np.zeros((n_envs, T, O), np.float32),
-            "next_observations": np.zeros((n_envs, T, O), np.float32),
-            "actions": np.zeros((n_envs, T, A), np.float32),
-            "rewards": np.zeros((n_envs, T), np.float32),
-            "terminals": np.zeros((n_envs, T), bool), "timeouts": np.zeros((n_envs, T), bool),
-            "qpos": np.zeros((n_envs, T, nq), np.float32), "qvel": np.zeros((n_envs, T, nv), np.float32)}
-    if actor is not None:
-        lane["action_log_probs"] = np.zeros((n_envs, T), np.float32)
-    l_obs, l_next, l_act, l_rew = (lane[k] for k in ("observations", "next_observations", "actions", "rewards"))
-    l_term, l_tout, l_qpos, l_qvel = (lane[k] for k in ("terminals", "timeouts", "qpos", "qvel"))
-    l_logp = lane.get("action_log_probs")
-    obs = np.zeros((n_envs, O), np.float64)
-    ep_of = np.full(n_envs, -1)
-    rngs: list[np.random.Generator | None] = [None] * n_envs
-    done: dict[int, _Episode] = {}
-    steps_taken, next_episode = 0, 0
+    def __init__(self, task: str, kind: str, seed: int, actor: TanhGaussianActor | None, n_envs: int,
+                 env_kwargs: dict[str, Any] | None):
+        info = _task_info(task)
+        self.kind, self.seed, self.actor, self.n = kind, int(seed), actor, int(n_envs)
+        self.envs = LockstepEnvs(info.gym_id, n_envs, env_kwargs)
+        T, A, O = self.envs.max_steps or 1000, info.act_dim, info.obs_dim
+        nq, nv = self.envs.raw[0].data.qpos.size, self.envs.raw[0].data.qvel.size
+        self.act_dim = A
+        self.lane = {"observations": np.zeros((n_envs, T, O), np.float32),
+                     "next_observations": np.zeros((n_envs, T, O), np.float32),
+                     "actions": np.zeros((n_envs, T, A), np.float32),
+                     "rewards": np.zeros((n_envs, T), np.float32),
+                     "terminals": np.zeros((n_envs, T), bool), "timeouts": np.zeros((n_envs, T), bool),
+                     "qpos": np.zeros((n_envs, T, nq), np.float32), "qvel": np.zeros((n_envs, T, nv), np.float32)}
+        if actor is not None:
+            self.lane["action_log_probs"] = np.zeros((n_envs, T), np.float32)
 
-    def start(i: int) -> None:
-        nonlocal next_episode
-        if steps_taken >= size:
-            ep_of[i] = -1
-            return
-        reset_seed, rngs[i] = dataset_episode_seeds(kind, seed, next_episode)
-        obs[i] = envs.reset(i, reset_seed)
-        ep_of[i] = next_episode
-        next_episode += 1
+    def run(self, first: int, stop: int | None, size: int | None, bar=None) -> dict[int, _Episode]:
+        envs, actor, n_envs, A, lane = self.envs, self.actor, self.n, self.act_dim, self.lane
+        l_obs, l_next, l_act, l_rew = (lane[k] for k in ("observations", "next_observations", "actions", "rewards"))
+        l_term, l_tout, l_qpos, l_qvel = (lane[k] for k in ("terminals", "timeouts", "qpos", "qvel"))
+        l_logp = lane.get("action_log_probs")
+        obs = np.zeros((n_envs, l_obs.shape[2]), np.float64)
+        ep_of = np.full(n_envs, -1)
+        rngs: list[np.random.Generator | None] = [None] * n_envs
+        done: dict[int, _Episode] = {}
+        steps_taken, next_episode = 0, int(first)
 
-    for i in range(n_envs):
-        start(i)
-    bar = tqdm(total=size, unit="step", disable=not progress, desc=f"{info.env} {kind}", smoothing=0.05)
-    noise = np.zeros((n_envs, A), np.float32)
-    try:
+        def start(i: int) -> None:
+            nonlocal next_episode
+            if (size is not None and steps_taken >= size) or (stop is not None and next_episode >= stop):
+                ep_of[i] = -1
+                return
+            reset_seed, rngs[i] = dataset_episode_seeds(self.kind, self.seed, next_episode)
+            obs[i] = envs.reset(i, reset_seed)
+            ep_of[i] = next_episode
+            next_episode += 1
+
+        for i in range(n_envs):
+            start(i)
+        noise = np.zeros((n_envs, A), np.float32)
         while (ep_of >= 0).any():
             active = np.flatnonzero(ep_of >= 0)
             if actor is not None:
@@ -929,14 +922,172 @@ def collect(task: str, kind: str, size: int, seed: int = 0, actor: TanhGaussianA
                 if terminated or truncated:
                     n = t + 1
                     done[int(ep_of[i])] = _Episode({k: v[i, :n].copy() for k, v in lane.items()}, n)
-                    bar.update(n)
+                    if bar is not None:
+                        bar.update(n)
                     start(i)
+        return done
+
+    def close(self) -> None:
+        self.envs.close()
+
+
+def _policy_arrays(actor: TanhGaussianActor) -> dict[str, np.ndarray]:
+    """A ``K = 1`` actor as ``save_policy``'s arrays (to rebuild it in another process)."""
+    arrays = {k: v.detach().cpu().numpy().copy() for k, v in actor.state_dict().items()}
+    arrays["max_action"] = np.array(actor.max_action, dtype=np.float32)
+    return arrays
+
+
+def _lanes_worker(conn, spec: dict) -> None:
+    """A collection worker: builds its lanes from ``spec``, runs the blocks ``(first, stop)`` it is
+    sent until it is sent None, and answers ``("ok", first, episodes)`` or ``("error", text)``."""
+    import traceback
+
+    from znsac.sweep import die_with_parent
+
+    die_with_parent()
+    torch.set_num_threads(1)
+    try:
+        actor = _policy_from_arrays(spec["actor"]) if spec["actor"] is not None else None
+        lanes = _Lanes(spec["task"], spec["kind"], spec["seed"], actor, spec["n_envs"], spec["env_kwargs"])
+        while (block := conn.recv()) is not None:
+            first, stop = block
+            conn.send(("ok", first, lanes.run(first, stop, None)))
+        lanes.close()
+    except EOFError:
+        pass
+    except Exception as err:  # noqa: BLE001 -- reported to the driver, which raises it
+        conn.send(("error", f"{type(err).__name__}: {err}\n{traceback.format_exc()}"))
+    conn.close()
+
+
+def _collect_parallel(task: str, kind: str, size: int, seed: int, actor: TanhGaussianActor | None,
+                      n_envs: int, env_kwargs: dict[str, Any] | None, workers: int, bar) -> dict[int, _Episode]:
+    """``collect``'s episodes from ``workers`` processes, in blocks of consecutive episodes handed
+    out in order, until the finished episodes 0, 1, 2, ... without a gap reach ``size`` steps:
+    the longest prefix that fits is then the one a single process finds."""
+    import multiprocessing as mp
+    from multiprocessing.connection import wait
+
+    ctx = mp.get_context("spawn")
+    spec = {"task": task, "kind": kind, "seed": int(seed), "n_envs": int(n_envs), "env_kwargs": env_kwargs,
+            "actor": _policy_arrays(actor) if actor is not None else None}
+    procs, conns = [], []
+    for _ in range(workers):
+        parent, child = ctx.Pipe()
+        proc = ctx.Process(target=_lanes_worker, args=(child, spec), daemon=True)
+        proc.start()
+        child.close()
+        procs.append(proc)
+        conns.append(parent)
+    done: dict[int, _Episode] = {}
+    next_first, prefix_end, prefix_steps = 0, 0, 0
+    block = n_envs  # episodes per block: a first guess, then sized from the mean episode length
+
+    def hand_out(conn) -> None:
+        nonlocal next_first
+        conn.send((next_first, next_first + block))
+        next_first += block
+
+    try:
+        for conn in conns:
+            hand_out(conn)
+        busy, idle = set(conns), []
+        while True:
+            for conn in wait(list(busy)):
+                busy.discard(conn)
+                try:
+                    msg = conn.recv()
+                except EOFError:
+                    raise RunError(f"dataset {task} {kind}: a collection worker died") from None
+                if msg[0] == "error":
+                    raise RunError(f"dataset {task} {kind}: a collection worker failed: {msg[1]}")
+                episodes = msg[2]
+                done.update(episodes)
+                if bar is not None:
+                    bar.update(sum(e.length for e in episodes.values()))
+                while prefix_end in done and prefix_steps < size:
+                    prefix_steps += done[prefix_end].length
+                    prefix_end += 1
+                if prefix_steps >= size:
+                    return done
+                mean_len = sum(e.length for e in done.values()) / len(done)
+                block = max(n_envs, int(math.ceil(size / (8 * workers * mean_len) / n_envs)) * n_envs)
+                # episodes probably still needed; blocks in flight may already hold them: then wait
+                needed = prefix_end + (size - prefix_steps) / mean_len
+                if next_first < 1.1 * needed + n_envs:
+                    hand_out(conn)
+                    busy.add(conn)
+                else:
+                    idle.append(conn)
+            if not busy:  # the guess fell short: more episodes after all
+                for conn in idle:
+                    hand_out(conn)
+                busy, idle = set(idle), []
+    finally:
+        for conn in conns:
+            with contextlib.suppress(OSError):
+                conn.send(None)
+        for proc in procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+        for conn in conns:
+            conn.close()
+
+
+def collect(task: str, kind: str, size: int, seed: int = 0, actor: TanhGaussianActor | None = None,
+            n_envs: int = 32, env_kwargs: dict[str, Any] | None = None,
+            progress: bool = False, workers: int = 1) -> dict[str, np.ndarray]:
+    """Collect whole episodes with a policy (or uniform random actions) over lockstep envs.
+
+    Episode ``j`` resets with ``dataset_episode_seeds(kind, seed, j)``'s seed and draws its noise
+    (the Gaussian noise of a sampled action, or the uniform random action) from its own generator.
+    Lanes start episodes 0, 1, 2, ... in order and stop starting them once the steps taken reach
+    ``size``; the result is the longest prefix of episodes whose total length is at most
+    ``size``. One batched policy forward per step over all ``n_envs`` lanes (a fixed batch shape,
+    so the floating-point results do not depend on how many lanes are busy). With ``workers > 1``
+    that many processes (one torch thread each) run blocks of consecutive episodes, each with its
+    own ``n_envs`` lanes; the arrays are the same as with one (an episode depends on its number
+    only), apart from the time.
+
+    Args:
+      task, kind: the task key and the dataset kind (``kind`` only selects the seeds).
+      size: the most samples to keep.
+      seed: the dataset seed.
+      actor: a ``K = 1`` tanh-Gaussian policy (actions sampled, like D4RL); None: uniform actions.
+      n_envs: lockstep lanes (per worker).
+      workers: processes.
+
+    Returns:
+      ``observations``, ``actions``, ``rewards``, ``terminals``, ``timeouts``,
+      ``next_observations``, ``qpos``, ``qvel`` and, with an actor, ``action_log_probs``.
+
+    Raises:
+      DataError: not even one whole episode fits in ``size``.
+      ConfigError: ``workers`` is not an integer >= 1.
+    """
+    from tqdm.auto import tqdm
+
+    info = _task_info(task)
+    if not (isinstance(workers, int) and workers >= 1):
+        raise ConfigError(f"workers: must be an integer >= 1, got {workers!r}")
+    bar = tqdm(total=size, unit="step", disable=not progress, desc=f"{info.env} {kind}", smoothing=0.05)
+    try:
+        if workers == 1:
+            lanes = _Lanes(task, kind, seed, actor, n_envs, env_kwargs)
+            try:
+                done = lanes.run(0, None, size, bar)
+            finally:
+                lanes.close()
+        else:
+            done = _collect_parallel(task, kind, size, seed, actor, n_envs, env_kwargs, workers, bar)
     finally:
         bar.close()
-        envs.close()
     kept, total = [], 0
     for j in range(len(done)):
-        if total + done[j].length > size:
+        if j not in done or total + done[j].length > size:
             break
         kept.append(done[j])
         total += done[j].length
@@ -972,7 +1123,7 @@ def _policy_metadata(behaviour: Mapping[str, Any], role: str) -> dict[str, Any]:
 
 def generate_arrays(name: str, size: int = 1_000_000, seed: int = 0,
                     behaviour_dir: str | os.PathLike = DEFAULT_BEHAVIOUR_DIR, n_envs: int = 32,
-                    progress: bool = False, cache: dict | None = None
+                    progress: bool = False, cache: dict | None = None, workers: int = 1
                     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The arrays and metadata of one of our datasets, without writing anything.
 
@@ -996,7 +1147,7 @@ def generate_arrays(name: str, size: int = 1_000_000, seed: int = 0,
                             **{f"{k}_version": v for k, v in versions().items()}}
     env_kwargs: dict[str, Any] = {}
     if kind == "random":
-        arrays = collect(info.env, kind, size, seed, None, n_envs, env_kwargs, progress)
+        arrays = collect(info.env, kind, size, seed, None, n_envs, env_kwargs, progress, workers)
         meta["algorithm"] = "uniform random actions in [-1, 1]"
     else:
         behaviour = load_behaviour(info.env, behaviour_dir)
@@ -1009,7 +1160,7 @@ def generate_arrays(name: str, size: int = 1_000_000, seed: int = 0,
                 arrays = cache[key]
             else:
                 actor = load_policy(folder / behaviour[kind]["file"])
-                arrays = collect(info.env, kind, size, seed, actor, n_envs, env_kwargs, progress)
+                arrays = collect(info.env, kind, size, seed, actor, n_envs, env_kwargs, progress, workers)
                 if cache is not None:
                     cache[key] = arrays
             meta.update(_policy_metadata(behaviour, kind))
@@ -1018,7 +1169,8 @@ def generate_arrays(name: str, size: int = 1_000_000, seed: int = 0,
             meta["iteration"] = meta[f"{kind}_policy_env_step"]
         elif kind == "medium-expert":
             parts = [generate_arrays(f"znsac-{info.env}-{k}-v5", size, seed, behaviour_dir, n_envs,
-                                     progress, cache if cache is not None else {})[0] for k in ("medium", "expert")]
+                                     progress, cache if cache is not None else {}, workers)[0]
+                     for k in ("medium", "expert")]
             arrays = {k: np.concatenate([parts[0][k], parts[1][k]]) for k in parts[0]}
             meta.update(_policy_metadata(behaviour, "medium"))
             meta.update(_policy_metadata(behaviour, "expert"))
@@ -1070,6 +1222,7 @@ def make_dataset(
     n_envs: int = 32,
     threads: int = 1,
     _cache: dict | None = None,
+    workers: int = 1,
 ) -> Path:
     """Generate one of our D4RL-style datasets and write it with ``znsac.data.write_d4rl``.
 
@@ -1100,6 +1253,7 @@ def make_dataset(
       manifest: the manifest to update with this dataset's entry (None: leave it).
       n_envs: lockstep lanes (part of what fixes the arrays: it is recorded).
       threads: torch threads for the policy forward.
+      workers: collection processes (see ``collect``; the arrays and the file do not depend on it).
 
     Returns:
       The written path.
@@ -1112,7 +1266,7 @@ def make_dataset(
 
     _set_threads(threads)
     t0 = time.perf_counter()
-    arrays, meta = generate_arrays(name, size, seed, behaviour_dir, n_envs, progress, _cache)
+    arrays, meta = generate_arrays(name, size, seed, behaviour_dir, n_envs, progress, _cache, workers)
     meta["generation_s"] = 0.0  # filled in the manifest only: the file's bytes stay deterministic
     parsed = parse_dataset_name(name)
     out = Path(out_dir)
@@ -1190,7 +1344,7 @@ def make_all(out_dir: str | os.PathLike = DEFAULT_DATASET_DIR, size: int = 1_000
              behaviour_dir: str | os.PathLike = DEFAULT_BEHAVIOUR_DIR,
              manifest: str | os.PathLike = DEFAULT_MANIFEST, tasks: Sequence[str] | None = None,
              kinds: Sequence[str] | None = None, n_envs: int = 32, threads: int = 1,
-             progress: bool = True) -> dict[str, list[str]]:
+             progress: bool = True, workers: int = 1) -> dict[str, list[str]]:
     """Make every dataset (4 tasks x 5 kinds) and update the manifest.
 
     ``random`` needs no behaviour policy and is always made; the other kinds of a task whose
@@ -1218,14 +1372,21 @@ def make_all(out_dir: str | os.PathLike = DEFAULT_DATASET_DIR, size: int = 1_000
                 print(f"skipping {name}: {missing}")
                 skipped.append(name)
                 continue
-            make_dataset(name, out_dir, size, seed, progress, behaviour_dir, manifest, n_envs, threads, cache)
+            make_dataset(name, out_dir, size, seed, progress, behaviour_dir, manifest, n_envs, threads, cache,
+                         workers)
             made.append(name)
     return {"made": made, "skipped": skipped}
 
 
+def manifest_datasets(manifest: str | os.PathLike = DEFAULT_MANIFEST) -> dict[str, dict[str, Any]]:
+    """The manifest's dataset entries by name (empty if there is no manifest yet)."""
+    path = Path(manifest)
+    return json.loads(path.read_text()).get("datasets", {}) if path.is_file() else {}
+
+
 def verify(name: str, manifest: str | os.PathLike = DEFAULT_MANIFEST,
            behaviour_dir: str | os.PathLike = DEFAULT_BEHAVIOUR_DIR, progress: bool = True,
-           threads: int = 1) -> dict[str, Any]:
+           threads: int = 1, workers: int = 1) -> dict[str, Any]:
     """Regenerate a dataset in memory and compare its ``array_hash`` with the manifest's.
 
     Returns:
@@ -1238,14 +1399,13 @@ def verify(name: str, manifest: str | os.PathLike = DEFAULT_MANIFEST,
     from znsac.data import parse_dataset_name
 
     parsed = parse_dataset_name(name)
-    path = Path(manifest)
-    entries = json.loads(path.read_text()).get("datasets", {}) if path.is_file() else {}
+    entries = manifest_datasets(manifest)
     if parsed.name not in entries:
-        raise DataError(f"dataset {parsed.name!r}: not in {path}")
+        raise DataError(f"dataset {parsed.name!r}: not in {manifest}")
     entry = entries[parsed.name]
     _set_threads(threads)
     _, meta = generate_arrays(parsed.name, entry["size_requested"], entry["seed"], behaviour_dir,
-                              entry["n_envs"], progress)
+                              entry["n_envs"], progress, workers=workers)
     if meta["array_hash"] != entry["array_hash"]:
         raise DataError(f"dataset {parsed.name!r}: regenerated array hash {meta['array_hash'][:12]} differs "
                         f"from the manifest's {entry['array_hash'][:12]} (package versions then "
@@ -1255,7 +1415,7 @@ def verify(name: str, manifest: str | os.PathLike = DEFAULT_MANIFEST,
 
 __all__ = [
     "GENERATOR_VERSION", "ReplayBuffer", "collect", "dataset_episode_seeds", "generate_arrays",
-    "load_behaviour", "load_policy", "load_run", "make_all", "make_dataset", "random_returns",
+    "load_behaviour", "load_policy", "load_run", "make_all", "make_dataset", "manifest_datasets", "random_returns",
     "replay_episodes", "save_policy", "select_policies", "sha256_file", "task_references",
     "train_behaviour", "train_episode_seed", "update_manifest", "verify", "versions",
 ]

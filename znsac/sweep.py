@@ -618,7 +618,7 @@ def _worker_main(conn) -> None:
     until it is sent None (one process for many groups: torch's imports cost seconds)."""
     import signal
 
-    _die_with_parent()
+    die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the driver's: it stops the workers
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
@@ -639,7 +639,7 @@ def _worker_main(conn) -> None:
     os._exit(0)
 
 
-def _die_with_parent() -> None:
+def die_with_parent() -> None:
     """Linux: SIGKILL this process when the process that started it dies (a killed sweep leaves no
     worker behind to race its successor)."""
     import ctypes
@@ -669,7 +669,7 @@ def _watch_driver(driver: dict, every: float = 0.1) -> None:
 
     Ray stops a dead driver's tasks on its own, but only once it notices, and a short run can finish
     (and delete its checkpoint) in that time; a killed sweep should stop where it was, like the local
-    backend's workers (``_die_with_parent``). Workers on other machines rely on Ray alone.
+    backend's workers (``die_with_parent``). Workers on other machines rely on Ray alone.
     """
     import threading
 
