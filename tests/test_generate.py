@@ -159,6 +159,8 @@ class TestSelectPolicies:
         assert refs["expert_is"] == "expert_sampled" and refs["random"]["episodes"] == 3
         assert "normalized_d4rl" in refs["random"]
         assert gen.load_behaviour("hopper", behaviour["dir"])["task"] == "hopper"
+        curve = (folder / m["run"]["progress"]).read_text().splitlines()
+        assert curve[0].split(",") == list(gen.PROGRESS_COLUMNS) and len(curve) - 1 == m["run"]["evaluations"]
 
     def test_medium_is_the_first_to_reach_the_band(self, behaviour, runs, tmp_path):
         sel = behaviour["manifest"]["selection"]

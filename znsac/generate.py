@@ -84,6 +84,7 @@ RUN_FILE, PROGRESS_FILE, CHECKPOINT_FILE = "run.json", "progress.csv", "checkpoi
 PROGRESS_COLUMNS = ("env_step", "updates", "episodes", "return_sampled", "std_sampled",
                     "return_det", "std_det", "wall_s", "snapshot")
 BEHAVIOUR_FILE = "behaviour.json"
+TRAINING_PROGRESS_FILE = "training_progress.csv"
 
 
 # =============================================================================== small helpers
@@ -653,7 +654,8 @@ def select_policies(
       sampled return.
 
     Writes under ``behaviour_dir/<task>/``: ``expert.npz``, ``medium.npz`` (``save_policy``),
-    ``medium_replay.npz`` (``actions`` float32, ``seeds``, ``lengths``, ``terminated``) and
+    ``medium_replay.npz`` (``actions`` float32, ``seeds``, ``lengths``, ``terminated``),
+    ``training_progress.csv`` (the run's ``progress.csv``: its evaluations over training) and
     ``behaviour.json`` (steps, returns raw and D4RL-normalized, sha256 of every file, the run's
     settings, the candidates' numbers, package versions).
 
@@ -762,13 +764,16 @@ def select_policies(
     med_s = _evaluate_file(out_dir / "medium.npz", info.gym_id, reference_episodes, REFERENCE_SEED, env_kwargs)
     _write_npz(out_dir / "medium_replay.npz", {"actions": recorded["action"], "seeds": seeds,
                                                "lengths": lengths, "terminated": terminated})
+    # the run's learning curve up to its final checkpoint (the data chapter plots it)
+    _write_progress(out_dir / TRAINING_PROGRESS_FILE,
+                    [r for r in rows if int(r["env_step"]) <= int(ckpt["env_step"])])
     manifest = {
         "task": info.env, "env_id": info.gym_id, "env_kwargs": env_kwargs,
         "generator_version": GENERATOR_VERSION, "versions": versions(),
         "run": {"dir": str(run_dir), "seed": run["seed"], "env_steps": int(ckpt["env_step"]),
                 "start_steps": run["start_steps"], "updates": int(ckpt["updates"]),
                 "wall_s": float(ckpt["wall_s"]), "episodes": len(ckpt["episodes"]),
-                "config": run["config"], "evaluations": len(rows)},
+                "config": run["config"], "evaluations": len(rows), "progress": TRAINING_PROGRESS_FILE},
         "selection": {"candidates": candidates, "episodes": episodes, "seed": SELECT_SEED,
                       "medium_fraction": medium_fraction, "target": target,
                       "medium_tolerance": medium_tolerance, "medium_rule": medium_rule,
