@@ -248,3 +248,23 @@ def test_notebooks_read_records_when_there_are_some(tmp_path):
     assert (written["dataset"] == "znsac-hopper-random-v5").all()
     assert sorted(zip(written["algo"], written["n_seeds"], written["n_scored"])) == [
         ("sac_bc", 2, 2), ("td3_bc", 3, 2), ("znsac_bc", 2, 2)]
+
+
+def test_behaviour_table_and_curves(tmp_path):
+    folder = tmp_path / "hopper"
+    folder.mkdir()
+    ret = lambda m: {"mean": m, "normalized_d4rl": m / 10}  # noqa: E731
+    (folder / "behaviour.json").write_text(json.dumps({
+        "task": "hopper", "env_id": "Hopper-v5",
+        "run": {"env_steps": 30, "wall_s": 7200.0, "progress": "training_progress.csv"},
+        "expert": {"env_step": 30, "return_sampled": ret(3000.0), "return_det": ret(3100.0)},
+        "medium": {"env_step": 10, "return_sampled": ret(1000.0)},
+        "medium_replay": {"samples": 9000, "episodes": 90},
+        "selection": {"medium_rule": "earliest snapshot in the band"}}))
+    (folder / "training_progress.csv").write_text(
+        "env_step,return_sampled,return_det\n10,1000,900\n20,2000,2100\n30,3000,3100\n")
+    t = book.behaviour_table(tmp_path)
+    assert t.loc[0, "SAC hours"] == 2.0 and t.loc[0, "medium / expert"] == pytest.approx(1 / 3)
+    c = book.behaviour_curves(tmp_path)
+    assert c["role"].tolist() == ["medium", "", "expert"] and set(c["task"]) == {"hopper"}
+    assert book.behaviour_table(tmp_path / "none").empty and book.behaviour_curves(tmp_path / "none").empty

@@ -592,6 +592,14 @@ def algo_palette(algos: Iterable[str]) -> dict[str, str]:
 # --------------------------------------------------------------------------- the datasets' manifest
 
 
+#: D4RL v2's dataset sizes, for the data chapter: 1M samples for random, medium and expert and 2M for
+#: medium-expert by D4RL's recipe; medium-replay by task from one secondary copy (NOTES.md: unconfirmed).
+D4RL_SIZES: dict[tuple[str | None, str], str] = {
+    (None, "random"): "1M", (None, "medium"): "1M", (None, "expert"): "1M", (None, "medium-expert"): "2M",
+    ("hopper", "medium-replay"): "402k (unconfirmed)", ("halfcheetah", "medium-replay"): "202k (unconfirmed)",
+    ("walker2d", "medium-replay"): "302k (unconfirmed)", ("ant", "medium-replay"): "302k (unconfirmed)",
+}
+
 #: The manifest of our datasets, written by ``znsac.generate``.
 MANIFEST = REPO / "data" / "manifest.json"
 
@@ -620,6 +628,9 @@ def manifest_tables(path: str | os.PathLike = MANIFEST) -> tuple[pd.DataFrame, p
                      "normalized std": d.get("normalized_d4rl_std")})
     datasets = pd.DataFrame(rows)
     if not datasets.empty:
+        datasets.insert(datasets.columns.get_loc("samples") + 1, "D4RL v2 samples",
+                        [D4RL_SIZES.get((r.task, r.kind), D4RL_SIZES.get((None, r.kind)))
+                         for r in datasets.itertuples()])
         datasets["_k"] = datasets["kind"].map({k: i for i, k in enumerate(TABLE1_KINDS)})
         datasets = datasets.sort_values(["task", "_k"]).drop(columns="_k").reset_index(drop=True)
     trows = []
@@ -637,6 +648,52 @@ def manifest_tables(path: str | os.PathLike = MANIFEST) -> tuple[pd.DataFrame, p
                       if isinstance(t.get("medium_return_sampled"), dict) else float("nan"),
                       "D4RL random (REF_MIN)": ref_min, "D4RL expert (REF_MAX)": ref_max})
     return datasets, pd.DataFrame(trows)
+
+
+#: Where ``znsac.generate.select_policies`` writes each task's behaviour artefacts.
+BEHAVIOUR_DIR = REPO / "data" / "behaviour"
+
+
+def behaviour_table(behaviour_dir: str | os.PathLike = BEHAVIOUR_DIR) -> pd.DataFrame:
+    """One row per task with committed behaviour policies (``behaviour.json``): the SAC run's
+    length and time, the expert and medium snapshots chosen, their returns (100 reference
+    episodes, actions sampled; raw and D4RL-normalized), and the medium-replay buffer's size."""
+    rows = []
+    for path in sorted(repo_path(behaviour_dir).glob("*/behaviour.json")):
+        b = json.loads(path.read_text())
+        run, exp, med, mr = b["run"], b["expert"], b["medium"], b["medium_replay"]
+        rows.append({
+            "task": b["task"], "env": b["env_id"], "SAC env steps": run["env_steps"],
+            "SAC hours": run["wall_s"] / 3600,
+            "expert step": exp["env_step"], "expert return": exp["return_sampled"]["mean"],
+            "expert normalized": exp["return_sampled"]["normalized_d4rl"],
+            "expert return (deterministic)": exp["return_det"]["mean"],
+            "medium step": med["env_step"], "medium return": med["return_sampled"]["mean"],
+            "medium normalized": med["return_sampled"]["normalized_d4rl"],
+            "medium / expert": med["return_sampled"]["mean"] / exp["return_sampled"]["mean"],
+            "medium rule": b["selection"]["medium_rule"],
+            "medium-replay samples": mr["samples"], "medium-replay episodes": mr["episodes"],
+        })
+    return pd.DataFrame(rows)
+
+
+def behaviour_curves(behaviour_dir: str | os.PathLike = BEHAVIOUR_DIR) -> pd.DataFrame:
+    """Every committed behaviour run's evaluations over training (``training_progress.csv``): columns
+    ``task``, ``env_step``, ``return_sampled``, ``return_det``, and ``role`` (``expert`` / ``medium``
+    on the snapshots chosen, else empty)."""
+    frames = []
+    for path in sorted(repo_path(behaviour_dir).glob("*/behaviour.json")):
+        b = json.loads(path.read_text())
+        curve = path.parent / b["run"].get("progress", "training_progress.csv")
+        if not curve.is_file():
+            continue
+        df = pd.read_csv(curve)[["env_step", "return_sampled", "return_det"]]
+        df.insert(0, "task", b["task"])
+        roles = {b["expert"]["env_step"]: "expert", b["medium"]["env_step"]: "medium"}
+        df["role"] = df["env_step"].map(roles).fillna("")
+        frames.append(df)
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(
+        columns=["task", "env_step", "return_sampled", "return_det", "role"])
 
 
 # --------------------------------------------------------------------------- glue
