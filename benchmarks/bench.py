@@ -487,6 +487,25 @@ def bench_generation(args, report: dict) -> list[dict]:
                      "raw_steps_per_s": raw,
                      "note": f"{simulated} transitions simulated in {s:.1f} s ({kept} kept: whole episodes up to size); "
                              f"one env's raw physics here: {raw:.0f} steps/s; cProfile of collect ({small} lanes): {top}"})
+    # the same collection in one process per core (znsac data make --workers), start-up included
+    workers = os.cpu_count() or 1
+    if workers > 1:
+        env, env_id, kwargs = PIPELINE_ENVS[0]
+        obs_dim, act_dim = SHAPES[env]
+        actor = TanhGaussianActor(make_generators([0]), obs_dim, act_dim)
+        size = 200_000 if not args.tiny else 2_000
+        t = time.perf_counter()
+        one = collect(env, "medium", size, seed=0, actor=actor, n_envs=lanes, env_kwargs=kwargs)
+        s1 = time.perf_counter() - t
+        t = time.perf_counter()
+        many = collect(env, "medium", size, seed=0, actor=actor, n_envs=lanes, env_kwargs=kwargs, workers=workers)
+        sw = time.perf_counter() - t
+        same = all(np.array_equal(one[k], many[k]) for k in one)
+        kept = int(many["rewards"].shape[0])
+        rows.append({"figure": f"dataset generation {env} (generate.collect, {workers} worker processes x {lanes} lanes)",
+                     "value": kept / sw, "unit": "transitions/s", "target": TARGETS["generation_transitions_per_s"],
+                     "note": f"{kept} transitions kept in {sw:.1f} s with {workers} processes (their start-up "
+                             f"included) against {s1:.1f} s in one ({kept / s1:.0f}/s); arrays identical: {same}"})
     return rows
 
 
@@ -620,10 +639,15 @@ def obstacle_notes(step_rows: list[dict], fig_rows: list[dict], report: dict) ->
             raw = f.get("raw_steps_per_s")
             physics = (f"; one env's physics alone takes {1e6 / raw:.0f} us of it here, collect runs at "
                        f"{100 * f['value'] / raw:.0f}% of that raw rate") if raw else ""
-            notes.append(f"{f['figure']}: {f['note']}. At 10k transitions/s the whole budget of a step is 100 us"
-                         f"{physics}. Reaching it needs several processes (episodes are seeded one by one, so they "
-                         "can be split) or batched stepping in C (mujoco.rollout) with gymnasium's observation and "
-                         "reward rebuilt outside it, and less per-lane Python in collect: changes to znsac.generate.")
+            if "worker processes" in f["figure"]:
+                notes.append(f"{f['figure']}: {f['note']}. Processes scale with free cores; on a machine whose cores "
+                             "are busy with other training they only share them.")
+            else:
+                notes.append(f"{f['figure']}: {f['note']}. At 10k transitions/s the whole budget of a step is 100 us"
+                             f"{physics}. One process cannot reach it; `znsac data make --workers N` splits the "
+                             "episodes over N processes (the row with worker processes), and batched stepping in C "
+                             "(mujoco.rollout) with gymnasium's observation and reward rebuilt outside it would "
+                             "cut the per-step Python.")
         elif f["figure"].startswith("load"):
             parts = report.get("loading_breakdown_s", {})
             share = parts.get("load_d4rl (training's keys)", math.nan) / f["value"]
