@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# The study's long jobs, each resumable: run the same command again after a stop and it goes on
+# from its last checkpoint. One thread per job: two single-threaded jobs use two cores best.
+#
+#   study/run.sh behaviour TASK [ENV_STEPS]   online SAC behaviour policy (default 1M steps; hopper 300k)
+#   study/run.sh select TASK                  pick expert/medium, write data/behaviour/TASK/
+#   study/run.sh datasets TASK                make TASK's five datasets (data/datasets/, manifest)
+#   study/run.sh sweep GRID DATASETS [ALGOS]  a sweep at the reduced budget into data/results/
+#   study/run.sh status                       where the behaviour runs and the sweeps stand
+#
+# Behaviour runs live outside the repository (RUNS, default /root/znsac_runs): their checkpoints hold
+# replay buffers of hundreds of MB. What is committed comes out of them through `select`.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+RUNS=${ZNSAC_RUNS:-/root/znsac_runs}
+PY=.venv/bin/python
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+mkdir -p "$RUNS/behaviour" "$RUNS/logs"
+
+default_steps() { case "$1" in hopper) echo 300000 ;; *) echo 1000000 ;; esac; }
+
+case "${1:-}" in
+  behaviour)
+    task=$2; steps=${3:-$(default_steps "$task")}
+    out="$RUNS/behaviour/$task-s0"
+    nohup $PY -c "from znsac.generate import train_behaviour; print(train_behaviour('$task', '$out', env_steps=$steps, seed=0, checkpoint_every=10000, progress=False))" \
+      >> "$out.log" 2>&1 &
+    echo "behaviour $task: pid $!, log $out.log" ;;
+  select)
+    task=$2
+    $PY -c "from znsac.generate import select_policies; select_policies('$task', '$RUNS/behaviour/$task-s0', progress=False)"
+    echo "wrote data/behaviour/$task/" ;;
+  datasets)
+    task=$2
+    nohup $PY -c "from znsac.generate import make_all; print(make_all(tasks=['$task'], progress=False))" \
+      > "$RUNS/logs/datasets-$task.log" 2>&1 &
+    echo "datasets $task: pid $!, log $RUNS/logs/datasets-$task.log" ;;
+  sweep)
+    grid=$2; datasets=$3; algos=${4:-}
+    log="$RUNS/logs/sweep-$grid-${datasets//[,*]/_}.log"
+    nohup .venv/bin/znsac sweep "$grid" --budget reduced --datasets "$datasets" ${algos:+--algos "$algos"} \
+      --workers 1 --results data/results >> "$log" 2>&1 &
+    echo "sweep $grid $datasets: pid $!, log $log" ;;
+  status)
+    for d in "$RUNS"/behaviour/*/; do
+      [ -f "$d/progress.csv" ] && tail -n 1 "$d/progress.csv" | awk -F, -v run="$(basename "$d")" \
+        '{printf "%s: %d env steps, return sampled %.0f, deterministic %.0f\n", run, $1, $4, $6}'
+    done
+    .venv/bin/znsac sweep status --results data/results 2>/dev/null || true ;;
+  *)
+    sed -n '2,12p' "$0"; exit 2 ;;
+esac
