@@ -12,6 +12,8 @@ from urllib.parse import unquote, urlparse
 import pytest
 import yaml
 
+from znsac import book
+
 REPO = Path(__file__).resolve().parents[1]
 CHAPTERS = ["book/index", "book/intro", "book/method", "book/data", "book/results", "notebooks/table1",
             "notebooks/figure2", "book/ablations", "notebooks/ablation", "notebooks/rho_sweep",
@@ -130,7 +132,11 @@ def test_findings_glue_resolved(built):
 def test_reproducing_shows_the_compute_of_the_runs(built):
     """The compute table is filled whatever the page order (it reads, or makes, Table 1's runs)."""
     text = (built / "book" / "reproducing.html").read_text(encoding="utf-8")
-    assert "<td>TD3-BC</td>" in text and "<td>ZNSAC-BC</td>" in text
+    source, records = book.all_records()  # the committed study records, or (none) Table 1's smoke set
+    algos = {r.config["algo"] for r in records}
+    assert algos and (source == "study" or algos == {"td3_bc", "sac_bc", "znsac_bc"})
+    for algo in algos:
+        assert f"<td>{book.ALGO_LABELS[algo]}</td>" in text, algo
 
 
 def test_every_module_is_on_the_api_page():
