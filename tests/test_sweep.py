@@ -70,12 +70,14 @@ def test_grid_sizes_and_run_directories(tmp_path):
     zn = [r for r in t1 if r.config.algo == "znsac_bc"]
     assert {r.config.q_normalization for r in zn} == {"zscore"}  # each algorithm's own settings
     ab = sweep.expand("ablation", "reduced", tmp_path)
-    assert len(ab) == 2 * 4 * 2 * len(sweep.ABLATION_RHOS) * 3
+    assert len(ab) == 2 * 3 * 2 * 1 * 3 == 36  # the study's part 2: 2 algorithms x 3 datasets x 2 normalizations
+    assert {r.dataset for r in ab} == {"hopper-medium", "halfcheetah-medium-replay", "walker2d-medium-expert"}
     assert {(r.config.algo, r.config.q_normalization) for r in ab} == {
         (a, q) for a in ("td3_bc", "sac_bc") for q in ("mean_abs", "zscore")}
     assert {r.config.rho for r in ab} == set(sweep.ABLATION_RHOS)
     rs = sweep.expand("rho_sweep", "smoke", tmp_path)
-    assert len(rs) == 4 * 2 * len(sweep.RHO_SWEEP_RHOS) * 2 and {r.config.algo for r in rs} == {"sac_bc"}
+    assert len(rs) == 3 * 2 * 5 * 2 and {r.config.algo for r in rs} == {"sac_bc"}  # smoke: 2 seeds
+    assert {r.config.rho for r in rs} == {0.5, 1.0, 2.5, 5.0, 10.0}
 
 
 def test_narrowing_from_the_command_line(tmp_path, data_dir):
@@ -133,7 +135,7 @@ def test_list_shows_grids_budgets_and_compute(capsys):
 
 
 def test_status_of_states_and_compute_left(tmp_path):
-    runs = sweep.expand("ablation", "smoke", tmp_path, datasets="hopper-medium", algos="td3_bc", seeds="0")
+    runs = sweep.expand("ablation", "smoke", tmp_path, datasets="hopper-medium", algos="td3_bc", seeds="0,1")
     sweep.write_manifest(runs, "ablation", "smoke")
     done, failed, running = runs[0].out, runs[1].out, runs[2].out
     done.mkdir(parents=True)

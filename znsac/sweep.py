@@ -138,21 +138,23 @@ class Grid:
         return len(self.algos) * len(self.datasets) * len(self.q_normalizations) * len(self.rhos)
 
 
-#: The rho values of the ablations. The paper uses rho = 2.5 only and reports no sweep; these span
+#: The datasets of the ablations: three that span the data's quality (the study's part 2).
+ABLATION_DATASETS = ("hopper-medium", "halfcheetah-medium-replay", "walker2d-medium-expert")
+#: The rho values of the ablations. The paper uses rho = 2.5 only and reports no sweep; the sweep spans
 #: TD3-BC's alpha study (sfujim/TD3_BC, alpha in 1..4) and an order of magnitude around 2.5.
-ABLATION_RHOS = (1.0, 2.5, 10.0)
+ABLATION_RHOS = (2.5,)
 RHO_SWEEP_RHOS = (0.5, 1.0, 2.5, 5.0, 10.0)
 
 GRIDS: dict[str, Grid] = {
     "table1": Grid("table1", "Table 1: every offline algorithm on every dataset, each with its own settings",
                    algos=offline_algos(), datasets=_datasets()),
     "ablation": Grid("ablation", "SAC-BC and TD3-BC with the fixed lambda (mean_abs, eqs 2/7) or the z-score "
-                     "(eq 8), at three rho values, on the medium datasets",
-                     algos=("td3_bc", "sac_bc"), datasets=_datasets(["medium"]),
+                     "(eq 8), rho = 2.5, on hopper-medium, halfcheetah-medium-replay and walker2d-medium-expert",
+                     algos=("td3_bc", "sac_bc"), datasets=ABLATION_DATASETS,
                      q_normalizations=("mean_abs", "zscore"), rhos=ABLATION_RHOS),
     "rho_sweep": Grid("rho_sweep", "SAC-BC's final score against rho, with either normalisation "
-                      "(SAC-BC with the z-score is ZNSAC-BC), on the medium datasets",
-                      algos=("sac_bc",), datasets=_datasets(["medium"]),
+                      "(SAC-BC with the z-score is ZNSAC-BC), on the ablation's three datasets",
+                      algos=("sac_bc",), datasets=ABLATION_DATASETS,
                       q_normalizations=("mean_abs", "zscore"), rhos=RHO_SWEEP_RHOS),
 }
 
