@@ -194,6 +194,15 @@ def test_study_runs_are_read_and_the_largest_budget_kept(tmp_path):
                       smoke=False)
 
 
+def test_a_run_found_twice_counts_once(tmp_path):
+    a = fake_run(tmp_path / "table1", "td3_bc", "hopper-medium", 0, 1000, [1.0, 2.0])
+    b = fake_run(tmp_path / "ablation", "td3_bc", "znsac-hopper-medium-v5", 0, 1000, [1.0, 2.0])  # the same run
+    fake_run(tmp_path / "ablation", "td3_bc", "hopper-medium", 1, 1000, [3.0, 4.0])
+    recs = book.find_study_runs(tmp_path, [("td3_bc", "mean_abs")])
+    assert len(recs) == 2 and sorted(r.config["seed"] for r in recs) == [0, 1]
+    assert {str(r.path) for r in recs if r.config["seed"] == 0} <= {str(a), str(b)}
+
+
 def test_compute_table(tmp_path):
     fake_run(tmp_path, "td3_bc", "hopper-medium", 0, 1000, [1.0])
     fake_run(tmp_path, "td3_bc", "hopper-medium", 1, 1000, [1.0])

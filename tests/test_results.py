@@ -110,3 +110,14 @@ class TestTable1:
 def test_read_run_needs_config(tmp_path):
     with pytest.raises(RunError, match="not a run directory"):
         results.read_run(tmp_path)
+
+
+def test_stale_temp_files_of_a_killed_write_are_removed(tmp_path):
+    # what atomic_write_bytes leaves when killed between mkstemp and os.replace
+    stale = tmp_path / ".evals.csv.k2j4x9.tmp"
+    stale.write_text("half a table")
+    keep = tmp_path / "evals.csv"
+    results.atomic_write_text(keep, "step,score\n")
+    assert results.remove_stale_temp_files(tmp_path) == [stale]
+    assert not stale.exists() and keep.read_text() == "step,score\n"
+    assert results.remove_stale_temp_files(tmp_path / "missing") == []

@@ -72,11 +72,11 @@ def test_grid_sizes_and_run_directories(tmp_path):
     ab = sweep.expand("ablation", "reduced", tmp_path)
     assert len(ab) == 2 * 3 * 2 * 1 * 3 == 36  # the study's part 2: 2 algorithms x 3 datasets x 2 normalizations
     assert {r.dataset for r in ab} == {"hopper-medium", "halfcheetah-medium-replay", "walker2d-medium-expert"}
-    assert {(r.config.algo, r.config.q_normalization) for r in ab} == {
-        (a, q) for a in ("td3_bc", "sac_bc") for q in ("mean_abs", "zscore")}
+    assert {(r.config.algo, r.config.q_normalization) for r in ab} == {  # SAC-BC + z-score is ZNSAC-BC
+        ("td3_bc", "mean_abs"), ("td3_bc", "zscore"), ("sac_bc", "mean_abs"), ("znsac_bc", "zscore")}
     assert {r.config.rho for r in ab} == set(sweep.ABLATION_RHOS)
     rs = sweep.expand("rho_sweep", "smoke", tmp_path)
-    assert len(rs) == 3 * 2 * 5 * 2 and {r.config.algo for r in rs} == {"sac_bc"}  # smoke: 2 seeds
+    assert len(rs) == 3 * 2 * 5 * 2 and {r.config.algo for r in rs} == {"sac_bc", "znsac_bc"}  # smoke: 2 seeds
     assert {r.config.rho for r in rs} == {0.5, 1.0, 2.5, 5.0, 10.0}
 
 
@@ -156,6 +156,33 @@ def test_status_of_states_and_compute_left(tmp_path):
     finally:
         lock.close()
     assert not sweep.is_running(running)
+
+
+def _fake_finished(run_dir: Path, config: Config) -> None:
+    run_dir.mkdir(parents=True)
+    results.atomic_write_json(run_dir / results.CONFIG_FILE, {"config": config.to_dict(), "meta": {}})
+    results.atomic_write_json(run_dir / results.DONE_FILE, {"status": "done", "steps": config.steps})
+
+
+def test_grids_share_their_common_runs(tmp_path):
+    ab = sweep.expand("ablation", "smoke", tmp_path, datasets="hopper-medium", seeds="0")
+    # SAC-BC with the z-score is ZNSAC-BC, under Table 1's name
+    assert {r.name.split("__")[0] for r in ab if r.config.q_normalization == "zscore"} == {"td3_bc", "znsac_bc"}
+    (t1,) = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-medium", algos="td3_bc", seeds="0")
+    same = next(r for r in ab if r.name == t1.name)
+    assert same.config == t1.config and same.out != t1.out
+    assert sweep.same_run_elsewhere(same.out, same.config) is None  # not finished anywhere yet
+    _fake_finished(t1.out, t1.config)
+    assert sweep.same_run_elsewhere(same.out, same.config) == t1.out
+    assert sweep.same_run_elsewhere(same.out, same.config.replace(hidden=32)) is None  # another config
+    for r in ab:
+        if r is not same:
+            _fake_finished(r.out, r.config)
+    report = sweep.run_sweep(ab, grid="ablation", budget="smoke", log=lambda _: None)
+    assert len(report.skipped) == len(ab) and report.elsewhere == {same.name: str(t1.out)}
+    assert not same.out.exists()  # read from where it is, not copied
+    (st,) = [s for s in sweep.sweep_status(tmp_path) if s.grid == "ablation"]
+    assert st.counts()["done"] == len(ab)
 
 
 def test_process_gone_sees_a_running_a_zombie_and_a_reaped_process():

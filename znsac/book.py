@@ -36,7 +36,7 @@ import numpy as np
 import pandas as pd
 
 from znsac import results
-from znsac.config import Config
+from znsac.config import Config, canonical_algo  # noqa: F401 -- canonical_algo is part of this module's API
 from znsac.errors import ConfigError, DataError, RunError
 
 #: The repository root; relative paths given to this module are taken from here.
@@ -96,14 +96,6 @@ def dataset_parts(name: str | os.PathLike) -> dict:
         return {"env": p.env, "kind": p.kind, "source": p.source}
     except DataError:
         return {"env": None, "kind": None, "source": None}
-
-
-def canonical_algo(algo: str, q_normalization: str | None = None) -> str:
-    """SAC-BC with the z-score is ZNSAC-BC and ZNSAC-BC with the mean-abs lambda is SAC-BC (their
-    configs differ in nothing else), so each such run has one name and one directory."""
-    if algo in ("sac_bc", "znsac_bc") and q_normalization in ("mean_abs", "zscore"):
-        return "znsac_bc" if q_normalization == "zscore" else "sac_bc"
-    return algo
 
 
 def default_normalization(algo: str) -> str:
@@ -332,6 +324,14 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
         if rhos is not None and not any(math.isclose(c["rho"], r) for r in rhos):
             continue
         recs.append(rec)
+    # one record per run: the grids share runs (znsac.sweep.same_run_elsewhere), and a run copied
+    # into two places would count twice
+    unique: dict[str, results.RunRecord] = {}
+    for rec in sorted(recs, key=lambda r: str(r.path)):
+        ident = results.run_identity(rec.config)
+        ident["dataset"] = canonical_dataset(ident["dataset"])
+        unique.setdefault(json.dumps(ident, sort_keys=True, default=str), rec)
+    recs = list(unique.values())
     best: dict[tuple, int] = {}
     for rec in recs:
         c = rec.config

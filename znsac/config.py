@@ -311,3 +311,11 @@ class Config:
 def config_fields() -> list[dataclasses.Field]:
     """The fields of Config, in order (for the CLI and the papermill parameter checks)."""
     return list(fields(Config))
+
+
+def canonical_algo(algo: str, q_normalization: str | None = None) -> str:
+    """SAC-BC with the z-score is ZNSAC-BC and ZNSAC-BC with the mean-abs lambda is SAC-BC (their
+    configs differ in nothing else), so each such run has one name and one directory."""
+    if algo in ("sac_bc", "znsac_bc") and q_normalization in ("mean_abs", "zscore"):
+        return "znsac_bc" if q_normalization == "zscore" else "sac_bc"
+    return algo

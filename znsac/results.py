@@ -19,6 +19,7 @@ a kill at any moment leaves either the old or the new version of a file, never a
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -67,8 +68,31 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
             os.unlink(tmp)
 
 
+def remove_stale_temp_files(directory: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files ``atomic_write_bytes`` leaves when its process is killed between
+    creating one and renaming it (``.<name>.<random>.tmp``); returns what was deleted. Call it only
+    where no other process writes (a run directory its trainer owns)."""
+    removed = []
+    d = Path(directory)
+    if d.is_dir():
+        for p in d.glob(".*.tmp"):
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+                removed.append(p)
+    return removed
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def run_identity(config: dict) -> dict:
+    """What makes two runs the same run: the stored config as the current code reads it, without
+    its runtime fields (``train.RUNTIME_FIELDS``: where and with how many threads it ran)."""
+    from znsac.config import Config
+    from znsac.train import RUNTIME_FIELDS
+
+    return {k: v for k, v in Config.canonical(config).items() if k not in RUNTIME_FIELDS}
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:

@@ -52,7 +52,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
-from znsac.config import ALGOS, Config
+from znsac.config import ALGOS, Config, canonical_algo
 from znsac.errors import ConfigError
 
 ATTEMPTS_FILE = "sweep_attempts.jsonl"
@@ -279,8 +279,9 @@ def expand(grid: str | Grid, budget: str | Budget, results: str | os.PathLike, *
                 for rho in g.rhos:
                     for seed in seed_list:
                         axes: dict[str, Any] = {"algo": algo, "dataset": source, "seed": int(seed)}
-                        if q is not None:
+                        if q is not None:  # SAC-BC with the z-score is ZNSAC-BC: one name in every grid
                             axes["q_normalization"] = q
+                            axes["algo"] = canonical_algo(algo, q)
                         if rho is not None:
                             axes["rho"] = float(rho)
                         cfg = Config(**{**base, **axes})
@@ -466,6 +467,25 @@ def is_finished(run_dir: str | os.PathLike) -> bool:
     from znsac.results import DONE_FILE
 
     return (Path(run_dir) / DONE_FILE).exists()
+
+
+def same_run_elsewhere(run_dir: str | os.PathLike, config: Config | dict) -> Path | None:
+    """A finished run of the same config in another grid of the same budget
+    (``<results>/<other grid>/<budget>/<same name>``), or None. The grids share runs (the ablation's
+    TD3-BC at rho 2.5 is Table 1's TD3-BC): such a run is trained once and read from where it is."""
+    from znsac import results
+
+    run_dir = Path(run_dir)
+    want = results.run_identity(config.to_dict() if isinstance(config, Config) else config)
+    budget, grid_root = run_dir.parent.name, run_dir.parent.parent
+    for other in sorted(grid_root.parent.glob(f"*/{budget}/{run_dir.name}")):
+        if other.parent.parent == grid_root or not is_finished(other):
+            continue
+        with contextlib.suppress(OSError, ValueError, KeyError, ConfigError):
+            stored = json.loads((other / results.CONFIG_FILE).read_text())["config"]
+            if results.run_identity(stored) == want:
+                return other
+    return None
 
 
 # --------------------------------------------------------------------------- groups
@@ -836,6 +856,7 @@ class SweepReport:
 
     total: int
     skipped: list[str] = field(default_factory=list)   # finished before this invocation
+    elsewhere: dict[str, str] = field(default_factory=dict)  # of those, the ones finished in another grid: where
     done: list[str] = field(default_factory=list)
     diverged: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
@@ -887,13 +908,18 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
     t0 = time.perf_counter()
     report = SweepReport(total=len(runs))
     write_manifest(runs, grid, budget)
-    todo = []
+    todo, shared = [], 0
     for r in runs:
         if is_finished(r.out):
             report.skipped.append(r.name)
+        elif not r.out.exists() and (other := same_run_elsewhere(r.out, r.config)) is not None:
+            report.skipped.append(r.name)
+            report.elsewhere[r.name] = str(other)
+            shared += 1
         else:
             todo.append(r)
-    log(f"znsac sweep: {len(runs)} runs, {len(report.skipped)} finished before, {len(todo)} to train "
+    log(f"znsac sweep: {len(runs)} runs, {len(report.skipped)} finished before"
+        + (f" ({shared} of them in another grid)" if shared else "") + f", {len(todo)} to train "
         f"({backend} backend)")
     if not todo:
         report.wall_s = time.perf_counter() - t0
@@ -1032,6 +1058,8 @@ def sweep_status(results: str | os.PathLike) -> list[GridStatus]:
         for name, entry in sorted(m["runs"].items()):
             cfg = entry["config"]
             state, step, error = run_state(manifest.parent / name)
+            if state == "not started" and (other := same_run_elsewhere(manifest.parent / name, cfg)) is not None:
+                state, step = run_state(other)[:2]
             states.append(RunState(name, cfg["algo"], state, step, int(cfg["steps"]), error))
             if state not in ("done", "diverged"):
                 rate, source = core_s_per_step(cfg, rates)

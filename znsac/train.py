@@ -243,7 +243,9 @@ class _Run:
         self.diverged: tuple[int, str] | None = None
 
     def prepare(self) -> None:
-        """Skip a finished run, refuse a directory of another run, load a checkpoint to resume."""
+        """Skip a finished run, refuse a directory of another run, load a checkpoint to resume;
+        the temporary files of a killed predecessor's interrupted writes are deleted."""
+        results.remove_stale_temp_files(self.out)
         cfg_path = self.out / results.CONFIG_FILE
         if cfg_path.exists():
             rec = results.read_run(self.out)
