@@ -277,3 +277,20 @@ def test_behaviour_table_and_curves(tmp_path):
     c = book.behaviour_curves(tmp_path)
     assert c["role"].tolist() == ["medium", "", "expert"] and set(c["task"]) == {"hopper"}
     assert book.behaviour_table(tmp_path / "none").empty and book.behaviour_curves(tmp_path / "none").empty
+
+
+def test_study_progress_counts_finished_and_shared_runs(tmp_path):
+    from znsac import sweep
+
+    assert book.study_progress(tmp_path)["finished"].tolist() == [0, 0, 0, 0]
+    for seed in (0, 1, 2):
+        (spec,) = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium", algos="td3_bc", seeds=str(seed))
+        spec.out.mkdir(parents=True)
+        results.atomic_write_json(spec.out / results.CONFIG_FILE, {"config": spec.config.to_dict(), "meta": {}})
+        results.atomic_write_json(spec.out / results.DONE_FILE, {"status": "done", "steps": spec.config.steps})
+    p = book.study_progress(tmp_path).set_index("grid", append=True)
+    table1, baselines, ablation, rho = p["finished"].tolist()
+    assert (table1, baselines, rho) == (3, 0, 0)
+    assert ablation == 3  # TD3-BC at rho 2.5 on hopper-medium is also the ablation's fixed-lambda TD3-BC
+    assert p["runs"].tolist() == [180, 120, 36, 90]
+    assert p["datasets complete"].tolist()[0] == "0 of 20"

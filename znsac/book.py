@@ -744,6 +744,39 @@ def all_records(results_dir: str | os.PathLike = DEFAULT_RESULTS, preset: str | 
     return runs.source, runs.records
 
 
+#: The study's parts at the reduced budget: (part, grid, algorithms or None for the grid's own).
+STUDY_PARTS: tuple[tuple[str, str, tuple[str, ...] | None], ...] = (
+    ("Table 1: TD3-BC, SAC-BC, ZNSAC-BC on the 20 datasets", "table1", ("td3_bc", "sac_bc", "znsac_bc")),
+    ("Baselines: IQL and BCQ on the 20 datasets", "table1", ("iql", "bcq")),
+    ("Ablation: fixed lambda against the z-score, TD3-BC and SAC-BC", "ablation", None),
+    ("rho sweep: SAC-BC with either normalization", "rho_sweep", None),
+)
+
+
+def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str = "reduced") -> pd.DataFrame:
+    """How far each part of the study is: per part, the runs it needs (``znsac.sweep.expand``), how
+    many are finished (in their own directory or, shared, in another grid's) and how many datasets
+    have all their runs. Counts files only: nothing is trained."""
+    from znsac import sweep
+
+    root = repo_path(results_dir)
+    rates = sweep.measured_rates(root) if root.exists() else {}
+    rows = []
+    for part, grid, algos in STUDY_PARTS:
+        runs = sweep.expand(grid, budget, root, algos=algos)
+        done = [r for r in runs if sweep.is_finished(r.out) or sweep.same_run_elsewhere(r.out, r.config)]
+        per_ds: dict[str, list[bool]] = {}
+        finished = {r.name for r in done}
+        for r in runs:
+            per_ds.setdefault(r.dataset, []).append(r.name in finished)
+        rows.append({"part": part, "grid": grid, "runs": len(runs), "finished": len(done),
+                     "datasets complete": f"{sum(all(v) for v in per_ds.values())} of {len(per_ds)}",
+                     "CPU-hours left (estimate)": sum(sweep.core_s_per_step(r.config.to_dict(), rates)[0]
+                                                      * r.config.steps for r in runs if r.name not in finished)
+                     / 3600})
+    return pd.DataFrame(rows)
+
+
 def compute_table(records: Sequence[results.RunRecord]) -> pd.DataFrame:
     """What the runs cost, per algorithm: runs, gradient steps, process time (training with its
     evaluations, as each run's ``done.json`` records it, divided by the number of runs that shared
