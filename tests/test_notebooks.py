@@ -294,3 +294,21 @@ def test_study_progress_counts_finished_and_shared_runs(tmp_path):
     assert ablation == 3  # TD3-BC at rho 2.5 on hopper-medium is also the ablation's fixed-lambda TD3-BC
     assert p["runs"].tolist() == [180, 120, 36, 90]
     assert p["datasets complete"].tolist()[0] == "0 of 20"
+
+
+def test_precision_comparison_and_bf16_kept_out_of_the_study(tmp_path):
+    for seed, s32, s16 in ((0, 50.0, 52.0), (1, 60.0, 58.0), (2, 40.0, 47.0)):
+        fake_run(tmp_path / "fp32", "td3_bc", "hopper-medium", seed, 1000, [s32, s32])
+        run = fake_run(tmp_path / "bf16", "td3_bc", "hopper-medium", seed, 1000, [s16, s16])
+        cfg = json.loads((run / results.CONFIG_FILE).read_text())
+        cfg["config"]["precision"] = "bf16"
+        results.atomic_write_json(run / results.CONFIG_FILE, cfg)
+    study = book.find_study_runs(tmp_path, [("td3_bc", "mean_abs")])
+    assert len(study) == 3 and {r.config.get("precision", "fp32") for r in study} == {"fp32"}
+    (row,) = book.precision_comparison(tmp_path).to_dict("records")
+    assert row["fp32 seeds"] == row["bf16 seeds"] == 3
+    assert row["fp32 mean"] == pytest.approx(50.0) and row["bf16 mean"] == pytest.approx(157 / 3)
+    assert (row["fp32 min"], row["fp32 max"]) == (40.0, 60.0) and row["inside fp32 range"]
+    assert book.precision_comparison(tmp_path / "fp32").empty
+    t = book.compute_table(book.all_records(tmp_path)[1])
+    assert sorted(t["precision"]) == ["bf16", "fp32"] and t["runs"].tolist() == [3, 3]

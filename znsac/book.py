@@ -307,11 +307,13 @@ def _ensure_runs(configs, out_root: Path, look_in, quiet: bool, same_run) -> lis
 
 
 def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str, str]],
-                    datasets: Sequence[str] | None = None, rhos: Sequence[float] | None = None
-                    ) -> list[results.RunRecord]:
+                    datasets: Sequence[str] | None = None, rhos: Sequence[float] | None = None,
+                    precision: str | None = "fp32") -> list[results.RunRecord]:
     """The finished runs under ``results_dir`` of the given ``(algo, q_normalization)`` variants,
-    on ``datasets`` (canonical names compared; None: any) at ``rhos`` (None: any). Where one
-    variant, dataset and rho has runs of several budgets, only the largest budget is kept."""
+    on ``datasets`` (canonical names compared; None: any) at ``rhos`` (None: any), trained in
+    ``precision`` (default fp32: the bf16 side-by-side runs never enter the study's numbers; None:
+    any). Where one variant, dataset and rho has runs of several budgets, only the largest budget
+    is kept."""
     want = {(canonical_algo(a, n), n) for a, n in variants}
     ds = None if datasets is None else {canonical_dataset(d) for d in datasets}
     recs = []
@@ -322,6 +324,8 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
         if ds is not None and canonical_dataset(c["dataset"]) not in ds:
             continue
         if rhos is not None and not any(math.isclose(c["rho"], r) for r in rhos):
+            continue
+        if precision is not None and c.get("precision", "fp32") != precision:
             continue
         recs.append(rec)
     # one record per run: the grids share runs (znsac.sweep.same_run_elsewhere), and a run copied
@@ -531,6 +535,33 @@ def run_scores(evals: pd.DataFrame) -> pd.DataFrame:
                      "kind": first["kind"], "rho": float(first["rho"]), "seed": int(first["seed"]),
                      "steps": int(first["steps"]), "final_evals": int(first["final_evals"]),
                      "score": results.run_score(ev, int(first["final_evals"]))})
+    return pd.DataFrame(rows)
+
+
+def precision_comparison(results_dir: str | os.PathLike = DEFAULT_RESULTS) -> pd.DataFrame:
+    """The bf16 side-by-side (issue: bf16 becomes an option only once its final scores lie inside the
+    fp32 runs' seed spread): for every algorithm and dataset with finished bf16 runs, the fp32 runs of
+    the same algorithm, dataset, rho and budget, Table 1's statistic per seed for both, and whether
+    the bf16 mean lies inside the fp32 seeds' range ``[min, max]``."""
+    variants = [algo_variant(a) for a in offline_algos()]
+    bf16 = find_study_runs(results_dir, variants, precision="bf16")
+    if not bf16:
+        return pd.DataFrame(columns=["algorithm", "dataset", "steps", "fp32 seeds", "fp32 mean", "fp32 min",
+                                     "fp32 max", "bf16 seeds", "bf16 mean", "bf16 - fp32", "inside fp32 range"])
+    fp32 = find_study_runs(results_dir, variants, precision="fp32")
+    scores = {p: run_scores(_annotate(results.load_runs([r.path for r in recs])))
+              for p, recs in (("fp32", fp32), ("bf16", bf16))}
+    rows = []
+    for (algo, ds, rho, steps), b in scores["bf16"].groupby(["algo", "dataset_name", "rho", "steps"], sort=True):
+        f32 = scores["fp32"]
+        f = f32[(f32.algo == algo) & (f32.dataset_name == ds) & (f32.rho == rho) & (f32.steps == steps)]
+        f = f[f.seed.isin(b.seed)]  # the same seeds
+        lo, hi = (f.score.min(), f.score.max()) if len(f) else (float("nan"), float("nan"))
+        rows.append({"algorithm": ALGO_LABELS.get(algo, algo), "dataset": ds, "steps": int(steps),
+                     "fp32 seeds": len(f), "fp32 mean": f.score.mean() if len(f) else float("nan"),
+                     "fp32 min": lo, "fp32 max": hi, "bf16 seeds": len(b), "bf16 mean": b.score.mean(),
+                     "bf16 - fp32": b.score.mean() - f.score.mean() if len(f) else float("nan"),
+                     "inside fp32 range": bool(len(f) >= 2 and lo <= b.score.mean() <= hi)})
     return pd.DataFrame(rows)
 
 
@@ -785,18 +816,21 @@ def compute_table(records: Sequence[results.RunRecord]) -> pd.DataFrame:
     for r in records:
         done = r.done or {}
         share = max(int(done.get("stacked_runs", 1)), 1)
-        rows.append({"algo": r.config["algo"], "steps": int(done.get("steps", r.config["steps"])),
+        rows.append({"algo": r.config["algo"], "precision": r.config.get("precision", "fp32"),
+                     "steps": int(done.get("steps", r.config["steps"])),
                      "wall_s": float(done.get("wall_s", float("nan"))) / share, "device": r.meta.get("device", "?")})
     df = pd.DataFrame(rows)
+    columns = ["algorithm", "precision", "runs", "steps", "wall-clock hours", "s per 1k steps", "device"]
     if df.empty:
-        return pd.DataFrame(columns=["algorithm", "runs", "steps", "wall-clock hours", "s per 1k steps", "device"])
-    out = (df.groupby("algo").agg(runs=("steps", "size"), steps=("steps", "sum"), wall_s=("wall_s", "sum"),
-                                  device=("device", lambda d: ", ".join(sorted(set(d)))))
+        return pd.DataFrame(columns=columns)
+    out = (df.groupby(["algo", "precision"]).agg(runs=("steps", "size"), steps=("steps", "sum"),
+                                                 wall_s=("wall_s", "sum"),
+                                                 device=("device", lambda d: ", ".join(sorted(set(d)))))
            .reset_index())
     out["s per 1k steps"] = 1000 * out["wall_s"] / out["steps"]
     out["wall-clock hours"] = out["wall_s"] / 3600
     out["algorithm"] = out["algo"].map(lambda a: ALGO_LABELS.get(a, a))
-    return out[["algorithm", "runs", "steps", "wall-clock hours", "s per 1k steps", "device"]]
+    return out[columns]
 
 
 # --------------------------------------------------------------------------- Sphinx: MathJax offline

@@ -132,6 +132,7 @@ class Grid:
     datasets: tuple[str, ...]
     q_normalizations: tuple[str | None, ...] = (None,)
     rhos: tuple[float | None, ...] = (None,)
+    fixed: tuple[tuple[str, Any], ...] = ()  # other Config fields every run of the grid has
 
     @property
     def cells(self) -> int:
@@ -156,6 +157,10 @@ GRIDS: dict[str, Grid] = {
                       "(SAC-BC with the z-score is ZNSAC-BC), on the ablation's three datasets",
                       algos=("sac_bc",), datasets=ABLATION_DATASETS,
                       q_normalizations=("mean_abs", "zscore"), rhos=RHO_SWEEP_RHOS),
+    "bf16_check": Grid("bf16_check", "ZNSAC-BC and TD3-BC with bf16 autocast on the ablation's three datasets: "
+                       "the side-by-side with Table 1's fp32 runs (same seeds) that bf16 must pass before it "
+                       "is used for study numbers",
+                       algos=("td3_bc", "znsac_bc"), datasets=ABLATION_DATASETS, fixed=(("precision", "bf16"),)),
 }
 
 
@@ -267,7 +272,10 @@ def expand(grid: str | Grid, budget: str | Budget, results: str | os.PathLike, *
     else:
         seed_list = parse_seeds(",".join(str(int(s)) for s in seeds))
     root = Path(results).expanduser().resolve() / g.name / b.name
-    base = {**b.config_fields(), "threads": 1, **overrides}
+    clash = sorted(set(overrides) & {k for k, _ in g.fixed})
+    if clash:
+        raise ConfigError(f"overrides: {', '.join(clash)} fixed by grid {g.name}")
+    base = {**b.config_fields(), "threads": 1, **dict(g.fixed), **overrides}
 
     runs: list[RunSpec] = []
     for algo in algo_list:
@@ -1107,6 +1115,8 @@ def format_grids(results: str | os.PathLike = "runs/sweeps") -> str:
             lines.append(f"  Q normalisation: {', '.join(str(q) for q in g.q_normalizations)}")
         if g.rhos != (None,):
             lines.append(f"  rho: {', '.join(f'{r:g}' for r in g.rhos)}")
+        if g.fixed:
+            lines.append(f"  fixed: {', '.join(f'{k}={v}' for k, v in g.fixed)}")
         for _, row in table[table["grid"] == gname].iterrows():
             lines.append(f"  --budget {row['budget']:<8} {row['runs']:>4} runs x {row['steps per run']:>9,} steps "
                          f"({row['seeds']} seeds): {row['CPU-hours']:,.1f} CPU-hours")
