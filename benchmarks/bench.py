@@ -659,9 +659,38 @@ def obstacle_notes(step_rows: list[dict], fig_rows: list[dict], report: dict) ->
     return notes
 
 
+#: Which section made a stored figure row written before rows carried their section.
+_SECTION_PREFIXES = (("online SAC", "online"), ("evaluation", "eval"), ("dataset generation", "generation"),
+                     ("load ", "loading"), ("runner's load", "loading"))
+
+
+def _section_of(row: dict) -> str:
+    return row.get("section") or next((sec for pre, sec in _SECTION_PREFIXES if row["figure"].startswith(pre)), "?")
+
+
+def merge_update(stored: dict, new: dict, sections: set[str], step_rows: list[dict], fig_rows: list[dict]
+                 ) -> tuple[dict, list[dict], list[dict]]:
+    """``--update``: the stored report with the re-measured sections' rows replaced and a line saying
+    when and at what load they were measured (the header's load stays the stored run's)."""
+    steps = step_rows if "steps" in sections else stored.get("steps", [])
+    kept = [f for f in stored.get("figures", []) if _section_of(f) not in sections]
+    merged = {**stored, "steps": steps, "figures": kept + fig_rows}
+    for key in ("loading_breakdown_s", "generation_profile", "profile"):
+        if key in new:
+            merged[key] = new[key]
+    merged["updates"] = [*stored.get("updates", []),
+                         {"sections": sorted(sections), "load_start": new["env"]["load_start"],
+                          "load_end": new["env"]["load_end"], "wall_s": new["env"]["wall_s"],
+                          "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}]
+    return merged, steps, merged["figures"]
+
+
 def format_table(step_rows: list[dict], fig_rows: list[dict], report: dict) -> str:
     lines = [f"znsac benchmark: {report['env']['cpu']}, torch {report['env']['torch']}, threads {report['env']['threads']}, "
              f"load {report['env']['load_start']} -> {report['env']['load_end']} (1/5/15-min averages, {report['env']['cores']} cores)"]
+    for u in report.get("updates", []):
+        lines.append(f"  re-measured {u['date']} (--update): {', '.join(u['sections'])}, load {u['load_start']} -> "
+                     f"{u['load_end']}")
     if step_rows:
         lines += ["", "Per-agent ms per gradient step (batch 256, sampling included); speedup = eager baseline / this, "
                   "median over interleaved rounds [quartiles]; roofline = matmul-only time at the measured bmm rate / "
@@ -710,6 +739,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument("--render", type=Path, metavar="BENCH_JSON",
                     help="measure nothing: print the table (and rewrite table.txt) of a stored bench.json")
+    ap.add_argument("--update", action="store_true",
+                    help="measure --sections only and replace those sections' rows in the stored OUT/bench.json "
+                         "(the other rows, and the header's machine load, stay from their own run)")
     args = ap.parse_args(argv)
     if args.render is not None:
         report = json.loads(args.render.read_text())
@@ -745,9 +777,13 @@ def main(argv=None) -> dict:
             l0 = load()
             for row in fn(args, report):
                 row["load"] = l0
+                row["section"] = name
                 fig_rows.append(row)
     report["env"]["load_end"] = load()
     report["env"]["wall_s"] = round(time.perf_counter() - t0, 1)
+    if args.update and (args.out / "bench.json").is_file():
+        report, step_rows, fig_rows = merge_update(json.loads((args.out / "bench.json").read_text()), report,
+                                                   sections, step_rows, fig_rows)
     report["steps"] = step_rows
     report["figures"] = fig_rows
     report["targets"] = targets_summary(step_rows, fig_rows)

@@ -121,3 +121,17 @@ def test_targets_summary_reads_k8_rows_and_figures():
             {"figure": "gen", "value": 6000.0, "unit": "transitions/s", "target": 10000.0}]
     met = [t["met"] for t in bench.targets_summary(rows, figs)]
     assert met == [True, False, True, False]
+
+
+def test_update_replaces_only_the_sections_measured():
+    stored = {"env": {"load_start": [5, 5, 5]}, "steps": [{"algo": "td3_bc"}],
+              "figures": [{"figure": "online SAC updates/s", "value": 80.0},       # old rows: no section field
+                          {"figure": "load a 1000k-transition file", "value": 2.9},
+                          {"figure": "runner's load_training_data of the same file", "value": 3.0}]}
+    new = {"env": {"load_start": [2, 2, 2], "load_end": [2, 2, 2], "wall_s": 20.0}, "loading_breakdown_s": {"x": 1}}
+    fresh = [{"figure": "load a 1000k-transition file for training", "value": 1.1, "section": "loading"}]
+    merged, steps, figs = bench.merge_update(stored, new, {"loading"}, [], fresh)
+    assert steps == [{"algo": "td3_bc"}]  # steps not re-measured: kept
+    assert [f["value"] for f in figs] == [80.0, 1.1]
+    assert merged["env"]["load_start"] == [5, 5, 5] and merged["updates"][0]["sections"] == ["loading"]
+    assert merged["loading_breakdown_s"] == {"x": 1}
