@@ -231,7 +231,7 @@ def test_notebooks_read_records_when_there_are_some(tmp_path):
     """Given a results directory with finished runs (here the tiny smoke set's), the notebooks read
     them as study results: no smoke banner, nothing trained, Table 1's CSV where it is told."""
     smoke = book.get_runs([book.algo_variant(a) for a in ("td3_bc", "sac_bc", "znsac_bc")], dataset=None,
-                          rhos=[2.5], preset="tiny")
+                          rhos=[2.5], preset="tiny", smoke=True)  # the smoke set, whatever data/results holds
     records = tmp_path / "results"
     for rec in smoke.records:
         shutil.copytree(rec.path, records / rec.path.name)
