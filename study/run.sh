@@ -6,8 +6,12 @@
 #   study/run.sh select TASK                  pick expert/medium, write data/behaviour/TASK/
 #   study/run.sh datasets TASK                make TASK's five datasets (data/datasets/, manifest)
 #   study/run.sh sweep GRID DATASETS [ALGOS]  a sweep at the reduced budget into data/results/
+#   study/run.sh pipeline TASK [TASK ...]     per task in turn: behaviour, select, datasets (study/pipeline.py)
+#   study/run.sh queue [FILE]                 the sweeps of study/queue.txt, one after the other
 #   study/run.sh status                       where the behaviour runs and the sweeps stand
 #
+# `pipeline` and `queue` run in the background, one core each, and can be started again after a stop:
+# every step skips what is finished and resumes what is not.
 # Behaviour runs live outside the repository (RUNS, default /root/znsac_runs): their checkpoints hold
 # replay buffers of hundreds of MB. What is committed comes out of them through `select`.
 set -euo pipefail
@@ -41,6 +45,13 @@ case "${1:-}" in
     nohup .venv/bin/znsac sweep "$grid" --budget reduced --datasets "$datasets" ${algos:+--algos "$algos"} \
       --workers 1 --results data/results >> "$log" 2>&1 &
     echo "sweep $grid $datasets: pid $!, log $log" ;;
+  pipeline)
+    shift
+    nohup $PY study/pipeline.py data "$@" >> "$RUNS/logs/pipeline.log" 2>&1 &
+    echo "pipeline $*: pid $!, log $RUNS/logs/pipeline.log" ;;
+  queue)
+    nohup $PY study/pipeline.py queue ${2:+"$2"} >> "$RUNS/logs/queue.log" 2>&1 &
+    echo "queue: pid $!, log $RUNS/logs/queue.log" ;;
   status)
     for d in "$RUNS"/behaviour/*/; do
       [ -f "$d/progress.csv" ] && tail -n 1 "$d/progress.csv" | awk -F, -v run="$(basename "$d")" \
@@ -48,5 +59,5 @@ case "${1:-}" in
     done
     .venv/bin/znsac sweep status --results data/results 2>/dev/null || true ;;
   *)
-    sed -n '2,12p' "$0"; exit 2 ;;
+    sed -n '2,13p' "$0"; exit 2 ;;
 esac
