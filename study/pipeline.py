@@ -26,6 +26,15 @@ RUNS = Path(os.environ.get("ZNSAC_RUNS", "/root/znsac_runs"))
 STEPS = {"hopper": 300_000}
 
 
+def _not_made(names: list[str]) -> list[str]:
+    """Those of ``names`` (``hopper-medium``) that the manifest lacks or whose file is not in data/datasets."""
+    from znsac import generate
+
+    made = generate.manifest_datasets()
+    return [n for n in names if f"znsac-{n}-v5" not in made
+            or not (generate.DEFAULT_DATASET_DIR / made[f"znsac-{n}-v5"]["file"]).is_file()]
+
+
 def say(msg: str) -> None:
     print(f"{time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {msg}", flush=True)
 
@@ -42,9 +51,7 @@ def data(tasks: list[str]) -> None:
         if not (generate.DEFAULT_BEHAVIOUR_DIR / task / generate.BEHAVIOUR_FILE).is_file():
             say(f"{task}: selecting the expert and medium policies")
             generate.select_policies(task, out, progress=False)
-        made = generate.manifest_datasets()
-        kinds = [k for k in KINDS if f"znsac-{task}-{k}-v5" not in made
-                 or not (generate.DEFAULT_DATASET_DIR / made[f"znsac-{task}-{k}-v5"]["file"]).is_file()]
+        kinds = [name.split("-", 1)[1] for name in _not_made([f"{task}-{k}" for k in KINDS])]
         if kinds:
             say(f"{task}: making {', '.join(kinds)}")
             say(f"{task}: {generate.make_all(tasks=[task], kinds=kinds, progress=False)}")
@@ -52,13 +59,10 @@ def data(tasks: list[str]) -> None:
 
 
 def _datasets_ready(grid: str, pattern_list: str) -> tuple[bool, list[str]]:
-    from znsac import generate, sweep
+    from znsac import sweep
 
-    made = generate.manifest_datasets()
-    names = sweep.GRIDS[grid].datasets
-    wanted = [n for n in names if any(fnmatch.fnmatch(n, p) for p in pattern_list.split(","))]
-    missing = [n for n in wanted if f"znsac-{n}-v5" not in made
-               or not (generate.DEFAULT_DATASET_DIR / made[f"znsac-{n}-v5"]["file"]).is_file()]
+    wanted = [n for n in sweep.GRIDS[grid].datasets if any(fnmatch.fnmatch(n, p) for p in pattern_list.split(","))]
+    missing = _not_made(wanted)
     return not missing and bool(wanted), missing
 
 

@@ -117,8 +117,9 @@ def _cmd_data_verify(ns) -> int:
         from znsac.data import KINDS, TASKS
 
         made = generate.manifest_datasets()
-        names = [n for n in (f"znsac-{env}-{kind}-v5" for env in TASKS for kind in KINDS) if n in made]
-        missing = [n for n in (f"znsac-{env}-{kind}-v5" for env in TASKS for kind in KINDS) if n not in made]
+        every = [f"znsac-{env}-{kind}-v5" for env in TASKS for kind in KINDS]
+        names = [n for n in every if n in made]
+        missing = [n for n in every if n not in made]
         if missing:
             print(f"not in the manifest (not made yet), not verified: {', '.join(missing)}")
     else:
