@@ -8,8 +8,12 @@ under ``$ZNSAC_RUNS/behaviour/<task>-s0``, default /root/znsac_runs), ``select_p
 ``data/behaviour/<task>/behaviour.json`` exists), then the task's datasets not yet in the manifest.
 
 ``queue``: each line ``GRID DATASETS [ALGOS]`` is ``znsac sweep GRID --budget reduced --datasets DATASETS
---algos ALGOS --workers 1 --results data/results``; a line whose datasets are not all made yet is skipped
-(so that no sweep makes a dataset the data job is making), and the queue goes on.
+--algos ALGOS --workers 1 --results data/results``, run for those of its datasets that are made already
+(so that no sweep makes a dataset the data job is making). After each sweep the file is read again and the
+first line with runs left goes next: a line whose datasets appear later (the data job made them) takes its
+place in the order, and the file may be edited while the queue runs. When every line with runs left waits
+for a dataset, the queue polls every ``POLL_S`` seconds; it ends when no line has runs left. A sweep that
+ends with runs of its line still unfinished (a failed run) is not tried again by the same queue process.
 """
 
 from __future__ import annotations
@@ -58,30 +62,73 @@ def data(tasks: list[str]) -> None:
         say(f"{task}: done")
 
 
-def _datasets_ready(grid: str, pattern_list: str) -> tuple[bool, list[str]]:
+POLL_S = 600
+
+
+def _made_and_missing(grid: str, pattern_list: str) -> tuple[list[str], list[str]]:
+    """The grid's datasets that ``pattern_list`` (``hopper-*,walker2d-medium``) names: (made, not made)."""
     from znsac import sweep
 
     wanted = [n for n in sweep.GRIDS[grid].datasets if any(fnmatch.fnmatch(n, p) for p in pattern_list.split(","))]
     missing = _not_made(wanted)
-    return not missing and bool(wanted), missing
+    return [n for n in wanted if n not in missing], missing
+
+
+def _runs_left(grid: str, datasets: list[str], algos: list[str]) -> int:
+    """How many of the line's runs are neither finished here nor finished in another grid of the budget."""
+    from znsac import sweep
+
+    if not datasets:
+        return 0
+    runs = sweep.expand(grid, "reduced", REPO / "data" / "results", datasets=datasets, algos=algos or None)
+    return sum(1 for r in runs if not sweep.is_finished(r.out) and sweep.same_run_elsewhere(r.out, r.config) is None)
+
+
+def _read_queue(path: Path) -> list[tuple[str, str, list[str]]]:
+    lines = []
+    for raw in path.read_text().splitlines():
+        line = raw.split("#", 1)[0].strip()
+        if line:
+            grid, datasets, *algos = line.split()
+            lines.append((grid, datasets, algos[0].split(",") if algos else []))
+    return lines
 
 
 def queue(path: Path) -> None:
-    for line in path.read_text().splitlines():
-        line = line.split("#", 1)[0].strip()
-        if not line:
+    tried: set[tuple] = set()
+    waiting_for: str | None = None
+    while True:
+        todo, waiting = None, []
+        for grid, patterns, algos in _read_queue(path):
+            key = (grid, patterns, tuple(algos))
+            if key in tried:
+                continue
+            made, missing = _made_and_missing(grid, patterns)
+            if _runs_left(grid, made, algos):
+                todo = (grid, made, algos, key)
+                break
+            if missing:
+                waiting.append(f"{grid} {patterns} ({', '.join(missing)})")
+        if todo is None:
+            if not waiting:
+                say("queue done: no line has runs left")
+                return
+            if waiting_for != "; ".join(waiting):
+                waiting_for = "; ".join(waiting)
+                say(f"waiting for datasets: {waiting_for}")
+            time.sleep(POLL_S)
             continue
-        grid, datasets, *algos = line.split()
-        ready, missing = _datasets_ready(grid, datasets)
-        if not ready:
-            say(f"skip {line}: not made yet: {', '.join(missing) or 'no dataset matches'}")
-            continue
+        grid, made, algos, key = todo
+        line = f"{grid} {','.join(made)}" + (f" {','.join(algos)}" if algos else "")
         say(f"sweep {line}")
-        cmd = [str(REPO / ".venv" / "bin" / "znsac"), "sweep", grid, "--budget", "reduced", "--datasets", datasets,
-               "--workers", "1", "--results", "data/results"] + (["--algos", algos[0]] if algos else [])
+        cmd = [str(REPO / ".venv" / "bin" / "znsac"), "sweep", grid, "--budget", "reduced", "--datasets",
+               ",".join(made), "--workers", "1", "--results", "data/results"] + (["--algos", ",".join(algos)] if algos else [])
         code = subprocess.call(cmd, cwd=REPO, stdin=subprocess.DEVNULL)
-        say(f"sweep {line}: exit {code}")
-    say("queue done")
+        left = _runs_left(grid, made, algos)
+        say(f"sweep {line}: exit {code}, {left} runs left")
+        if left:
+            tried.add(key)
+        waiting_for = None
 
 
 if __name__ == "__main__":
