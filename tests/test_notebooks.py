@@ -166,6 +166,18 @@ def test_fmt():
     assert book.as_seeds(3) == [0, 1, 2] and book.as_seeds([4, 7]) == [4, 7]
 
 
+
+def test_final_metric_averages_the_last_or_first_fraction_of_each_run():
+    rows = [{"run": run, "algo": "sac_bc", "q_normalization": "zscore", "variant": "ZNSAC-BC", "rho": 2.5,
+             "seed": seed, "step": 10 * (i + 1), "alpha": base + i}
+            for run, seed, base in (("a", 0, 0.0), ("b", 1, 100.0)) for i in range(10)]
+    frame = pd.DataFrame(rows)
+    final = book.final_metric(frame, "alpha", 0.2).set_index("run")["alpha"]
+    assert final.to_dict() == {"a": 8.5, "b": 108.5}  # mean of the last 2 of 10 rows
+    first = book.final_metric(frame, "alpha", 0.3, first=True).set_index("run")["alpha"]
+    assert first.to_dict() == {"a": 1.0, "b": 101.0}  # mean of the first 3
+    assert book.final_metric(frame, "alpha", 0.01)["alpha"].tolist() == [9.0, 109.0]  # at least one row
+
 def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5):
     cfg = Config(algo=algo, dataset=dataset, seed=seed, steps=steps, final_evals=2, rho=rho)
     run = root / book.run_dir_name(cfg)

@@ -511,17 +511,17 @@ def get_runs(variants: Sequence[tuple[str, str]], *, dataset: str | None, rhos: 
 # --------------------------------------------------------------------------- statistics
 
 
-def final_metric(metrics: pd.DataFrame, column: str, fraction: float = 0.1) -> pd.DataFrame:
-    """Per run, the mean of ``column`` over the final ``fraction`` of its logged rows (at least one),
-    with the run's algo, q_normalization, variant, rho, seed."""
+def final_metric(metrics: pd.DataFrame, column: str, fraction: float = 0.1, *, first: bool = False) -> pd.DataFrame:
+    """Per run, the mean of ``column`` over the final ``fraction`` of its logged rows (at least one;
+    the first ``fraction`` if ``first``), with the run's algo, q_normalization, variant, rho, seed."""
     rows = []
     for run, m in metrics.dropna(subset=[column]).groupby("run", sort=True):
         m = m.sort_values("step")
         n = max(1, int(round(len(m) * fraction)))
-        first = m.iloc[0]
-        rows.append({"run": run, "algo": first["algo"], "q_normalization": first["q_normalization"],
-                     "variant": first["variant"], "rho": float(first["rho"]), "seed": int(first["seed"]),
-                     column: float(m[column].tail(n).mean())})
+        head = m.iloc[0]
+        rows.append({"run": run, "algo": head["algo"], "q_normalization": head["q_normalization"],
+                     "variant": head["variant"], "rho": float(head["rho"]), "seed": int(head["seed"]),
+                     column: float((m[column].head(n) if first else m[column].tail(n)).mean())})
     return pd.DataFrame(rows)
 
 
