@@ -24,7 +24,7 @@ MATHJAX := _build/mathjax/node_modules/mathjax/es5/tex-chtml.js
 book: $(STAMP)
 	@test -f $(MATHJAX) || npm install --silent --no-audit --no-fund --no-package-lock --fetch-retries=1 --fetch-timeout=30000 --prefix _build/mathjax mathjax@3.2.2 \
 	  || echo "make: npm unavailable: the book's equations will load MathJax from its CDN when viewed"
-	$(BIN)/jupyter-book build . -W -n --keep-going
+	$(BIN)/jupyter-book build . --all -W -n --keep-going
 
 # Unit tests and the notebooks' nbval checks.
 test: $(STAMP)

@@ -145,3 +145,10 @@ def test_every_module_is_on_the_api_page():
     modules = sorted(p.stem for p in (REPO / "znsac").glob("*.py") if p.stem != "__init__")
     missing = [m for m in modules if f".. automodule:: znsac.{m}\n" not in api]
     assert not missing, f"add to book/api.md: {', '.join('znsac.' + m for m in missing)}"
+
+
+def test_make_book_rebuilds_every_page():
+    """Sphinx re-reads only changed sources by default, so a page whose notebook is unchanged would keep
+    the numbers of older run records (and the findings page their glue): ``make book`` passes ``--all``."""
+    recipe = [line for line in (REPO / "Makefile").read_text().splitlines() if "jupyter-book build" in line]
+    assert recipe and all(" --all " in line for line in recipe), recipe
