@@ -215,6 +215,22 @@ def test_a_run_found_twice_counts_once(tmp_path):
     assert {str(r.path) for r in recs if r.config["seed"] == 0} <= {str(a), str(b)}
 
 
+
+def test_baselines_have_no_rho_and_are_found_at_any(tmp_path):
+    """IQL and BCQ keep their placeholder rho: a notebook asking for rho 2.5 builds their configs and
+    finds their records all the same (Table 1 and Figure 2 show them beside the RL-BC algorithms)."""
+    cfg = book.make_config("iql", "none", "hopper-medium", 2.5, 0, steps=100)
+    assert cfg.rho == 1.0 and book.make_config("td3_bc", "mean_abs", "hopper-medium", 5.0, 0).rho == 5.0
+    root = tmp_path / "table1"
+    run = root / book.run_dir_name(cfg)
+    run.mkdir(parents=True)
+    results.atomic_write_json(run / results.CONFIG_FILE, {"config": cfg.to_dict(), "meta": {"env": "hopper"}})
+    results.atomic_write_text(run / results.EVALS_FILE, results.rows_to_csv([{"step": 100, "score": 1.0}]))
+    results.atomic_write_json(run / results.DONE_FILE, {"status": "done", "steps": 100, "wall_s": 1.0})
+    fake_run(root, "td3_bc", "hopper-medium", 0, 1000, [1.0], rho=1.0)  # an RL-BC run at another rho stays out
+    recs = book.find_study_runs(tmp_path, [("iql", "none"), ("td3_bc", "mean_abs")], rhos=[2.5])
+    assert [r.config["algo"] for r in recs] == ["iql"]
+
 def test_compute_table(tmp_path):
     fake_run(tmp_path, "td3_bc", "hopper-medium", 0, 1000, [1.0])
     fake_run(tmp_path, "td3_bc", "hopper-medium", 1, 1000, [1.0])

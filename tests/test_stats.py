@@ -14,10 +14,10 @@ def table(cells: dict[tuple[str, str], list[float]]) -> pd.DataFrame:
                          for (v, t), scores in cells.items() for i, s in enumerate(scores)])
 
 
-# A leads on t1 by 5 (each cell mean within +-1 under any resampling of its 2 seeds), B leads on t2 by 10;
+# A leads on t1 by 5 (each cell mean within +-1 under any resampling of its 3 seeds), B leads on t2 by 10;
 # t3 has runs of A only.
-CELLS = {("A", "t1"): [10.0, 12.0], ("A", "t2"): [20.0, 22.0], ("A", "t3"): [99.0, 99.0],
-         ("B", "t1"): [5.0, 7.0], ("B", "t2"): [30.0, 32.0]}
+CELLS = {("A", "t1"): [10.0, 11.0, 12.0], ("A", "t2"): [20.0, 21.0, 22.0], ("A", "t3"): [99.0, 99.0, 99.0],
+         ("B", "t1"): [5.0, 6.0, 7.0], ("B", "t2"): [30.0, 31.0, 32.0]}
 
 
 def test_interquartile_mean_is_scipys_trim_mean():
@@ -33,17 +33,17 @@ def test_interquartile_mean_is_scipys_trim_mean():
 
 def test_aggregate_over_the_common_datasets():
     agg = stats.aggregate(table(CELLS), n_boot=500).set_index("variant")
-    assert agg.loc["A", "n_tasks"] == 2 and agg.loc["A", "n_runs"] == 4  # t3 (A only) left out
+    assert agg.loc["A", "n_tasks"] == 2 and agg.loc["A", "n_runs"] == 6  # t3 (A only) left out
     assert agg.loc["A", "mean"] == pytest.approx(16.0) and agg.loc["B", "mean"] == pytest.approx(18.5)
-    assert agg.loc["A", "iqm"] == pytest.approx(16.0)  # 10, 12, 20, 22: the middle two
-    assert agg.loc["B", "iqm"] == pytest.approx(18.5)  # 5, 7, 30, 32 -> 7, 30
+    assert agg.loc["A", "iqm"] == pytest.approx(16.0)  # 10, 11, 12, 20, 21, 22: one cut from each end
+    assert agg.loc["B", "iqm"] == pytest.approx(18.5)  # 6, 7, 30, 31
     assert agg.loc["A", "mean_rank"] == 1.5 and agg.loc["B", "mean_rank"] == 1.5  # one win each
     for v in "AB":
         assert agg.loc[v, "mean_low"] <= agg.loc[v, "mean"] <= agg.loc[v, "mean_high"]
         assert agg.loc[v, "iqm_low"] <= agg.loc[v, "iqm"] <= agg.loc[v, "iqm_high"]
     # A alone: every dataset of A counts
     alone = stats.aggregate(table(CELLS), variants=["A"], n_boot=100)
-    assert alone["n_tasks"].item() == 3 and alone["mean"].item() == pytest.approx((22 + 42 + 198) / 6)
+    assert alone["n_tasks"].item() == 3 and alone["mean"].item() == pytest.approx((33 + 63 + 297) / 9)
 
 
 def test_aggregate_ranks_the_better_variant_first():
@@ -55,7 +55,7 @@ def test_aggregate_ranks_the_better_variant_first():
 
 def test_compare_effect_interval_and_verdict():
     c = stats.compare(table(CELLS), "A", "B", n_boot=2000)
-    assert c.tasks == ["t1", "t2"] and c.wins == 1 and c.min_seeds == 2
+    assert c.tasks == ["t1", "t2"] and c.wins == 1 and c.min_seeds == 3
     assert c.effect == pytest.approx((5 - 10) / 2)
     # any resampling keeps t1's lead in [3, 7] and t2's in [-12, -8]: the mean lead lies in [-4.5, -0.5]
     assert -4.5 <= c.low <= c.effect <= c.high <= -0.5
@@ -71,9 +71,11 @@ def test_compare_effect_interval_and_verdict():
 def test_compare_overlap_one_seed_and_no_common_dataset_are_undecided():
     overlap = {("A", "t1"): [0.0, 10.0], ("B", "t1"): [4.0, 6.0]}
     assert stats.compare(table(overlap), "A", "B").verdict == stats.UNDECIDED
-    one_seed = {("A", "t1"): [50.0], ("B", "t1"): [1.0, 2.0]}
+    one_seed = {("A", "t1"): [50.0], ("B", "t1"): [1.0, 2.0, 3.0]}
     c = stats.compare(table(one_seed), "A", "B")
-    assert c.effect == pytest.approx(48.5) and c.min_seeds == 1 and c.verdict == stats.UNDECIDED
+    assert c.effect == pytest.approx(48.0) and c.min_seeds == 1 and c.verdict == stats.UNDECIDED
+    two_seeds = {("A", "t1"): [50.0, 51.0], ("B", "t1"): [1.0, 2.0]}  # far apart, but two seeds decide nothing
+    assert stats.compare(table(two_seeds), "A", "B").verdict == stats.UNDECIDED
     none = stats.compare(table({("A", "t1"): [1.0, 2.0], ("B", "t2"): [1.0, 2.0]}), "A", "B")
     assert none.tasks == [] and np.isnan(none.effect) and none.verdict == stats.UNDECIDED
 
@@ -100,6 +102,6 @@ def test_verdict_reads_the_interval():
 def test_nan_scores_are_dropped_and_a_missing_column_is_named():
     cells = table(CELLS)
     cells.loc[0, "score"] = float("nan")  # a run that diverged before its first evaluation
-    assert stats.aggregate(cells, n_boot=50).set_index("variant").loc["A", "n_runs"] == 3
+    assert stats.aggregate(cells, n_boot=50).set_index("variant").loc["A", "n_runs"] == 5
     with pytest.raises(ConfigError, match="'score'"):
         stats.aggregate(cells.drop(columns="score"))

@@ -35,8 +35,8 @@ from typing import Iterable, Sequence
 import numpy as np
 import pandas as pd
 
-from znsac import results
-from znsac.config import Config, canonical_algo  # noqa: F401 -- canonical_algo is part of this module's API
+from znsac import results, stats
+from znsac.config import BASELINES, Config, canonical_algo  # noqa: F401 -- canonical_algo is part of this module's API
 from znsac.errors import ConfigError, DataError, RunError
 
 #: The repository root; relative paths given to this module are taken from here.
@@ -218,9 +218,17 @@ PROTOCOL_FIELDS = ("steps", "eval_every", "eval_episodes", "final_evals", "log_e
 
 def make_config(algo: str, q_normalization: str, dataset: str | os.PathLike, rho: float, seed: int,
                 **protocol) -> Config:
-    """The Config of one run of a variant (``algo`` with ``q_normalization``)."""
-    return Config(algo=canonical_algo(algo, q_normalization), q_normalization=q_normalization,
-                  dataset=str(dataset), rho=float(rho), seed=int(seed), **protocol)
+    """The Config of one run of a variant (``algo`` with ``q_normalization``). The baselines (IQL, BCQ)
+    have no rho: theirs stays at its placeholder, whatever ``rho`` says."""
+    algo = canonical_algo(algo, q_normalization)
+    rho_field = {} if algo in BASELINES else {"rho": float(rho)}
+    return Config(algo=algo, q_normalization=q_normalization, dataset=str(dataset), seed=int(seed), **rho_field,
+                  **protocol)
+
+
+def _unique(configs: Sequence[Config]) -> list[Config]:
+    """``configs`` without repeats, in order (a baseline's config is the same at every rho)."""
+    return list({config_key(c): c for c in configs}.values())
 
 
 def config_key(config: Config | dict) -> str:
@@ -323,7 +331,7 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
             continue
         if ds is not None and canonical_dataset(c["dataset"]) not in ds:
             continue
-        if rhos is not None and not any(math.isclose(c["rho"], r) for r in rhos):
+        if rhos is not None and c["algo"] not in BASELINES and not any(math.isclose(c["rho"], r) for r in rhos):
             continue
         if precision is not None and c.get("precision", "fp32") != precision:
             continue
@@ -452,13 +460,14 @@ def _annotate(df: pd.DataFrame) -> pd.DataFrame:
     return df
 
 
-def get_runs(variants: Sequence[tuple[str, str]], *, dataset: str | None, rhos: Sequence[float],
+def get_runs(variants: Sequence[tuple[str, str]], *, dataset: str | Sequence[str] | None, rhos: Sequence[float],
              seeds: int | Sequence[int] = 5, steps: int | None = None, eval_every: int = 5_000,
              eval_episodes: int = 10, final_evals: int = 10, diagnostics_every: int = 5_000,
              results_dir: str = DEFAULT_RESULTS, runs_dir: str = DEFAULT_RUNS, smoke: bool | str = "auto",
              preset: str | None = None, any_rho: bool = False, threads: int = 1,
              smoke_variants: Sequence[tuple[str, str]] | None = None) -> Runs:
-    """The runs of ``variants`` (``(algo, q_normalization)`` pairs) on ``dataset`` at each rho.
+    """The runs of ``variants`` (``(algo, q_normalization)`` pairs) on ``dataset`` (one name or a
+    list) at each rho.
 
     - ``steps`` None and ``smoke`` not True: the finished runs under ``results_dir`` (any seeds,
       the largest budget found); if there are none and ``smoke`` is ``"auto"``, a smoke set;
@@ -467,22 +476,23 @@ def get_runs(variants: Sequence[tuple[str, str]], *, dataset: str | None, rhos: 
     - ``steps`` a number: runs with that protocol and ``seeds``, found under ``results_dir`` or
       ``runs_dir``, the missing ones trained into ``runs_dir``.
 
-    ``dataset`` None means any dataset (Table 1, Figure 2); the smoke set then uses its own.
+    ``dataset`` None means any dataset (Table 1, Figure 2); the smoke set always uses its own one.
     ``any_rho`` reads study runs at any rho (the smoke set still uses ``rhos``). ``smoke_variants``:
     the variants of the smoke set, if not all of ``variants``. ``threads``: torch
     threads of the runs trained for a ``steps`` budget (0: torch's default); smoke runs use one.
     """
     variants = [(canonical_algo(a, n), n) for a, n in variants]
+    datasets = None if dataset is None else as_list(dataset)
+    label = None if datasets is None else ", ".join(map(str, datasets))
     if smoke not in (True, False, "auto"):
         raise ConfigError(f"smoke: must be True, False or 'auto', got {smoke!r}")
     if steps is None and smoke is not True:
-        found = find_study_runs(results_dir, variants, None if dataset is None else [dataset],
-                                None if any_rho else rhos)
+        found = find_study_runs(results_dir, variants, datasets, None if any_rho else rhos)
         if found:
-            return Runs("study", found, dataset=dataset)
+            return Runs("study", found, dataset=label)
         if smoke is False:
             raise RunError(f"{repo_path(results_dir)}: no finished runs of {', '.join(map(str, variants))} on "
-                           f"{dataset or 'any dataset'}; train them, or pass smoke='auto'")
+                           f"{label or 'any dataset'}; train them, or pass smoke='auto'")
     if steps is None or smoke is True:
         p = smoke_preset(preset)
         ds = smoke_dataset(p)
@@ -492,20 +502,22 @@ def get_runs(variants: Sequence[tuple[str, str]], *, dataset: str | None, rhos: 
                         final_evals=p.final_evals, log_every=p.log_every, diagnostics_every=p.diagnostics_every,
                         batch_size=p.batch_size, checkpoint_every=0, threads=1)
         sv = [(canonical_algo(a, n), n) for a, n in (smoke_variants or variants)]
-        configs = [make_config(a, n, ds, r, s, **protocol) for a, n in sv for r in rhos for s in p.seeds]
+        configs = _unique([make_config(a, n, ds, r, s, **protocol) for a, n in sv for r in rhos for s in p.seeds])
         notes = []
-        if dataset is not None and canonical_dataset(dataset) != canonical_dataset(ds):
-            notes.append(f"The dataset asked for, {canonical_dataset(dataset)}, is replaced by the smoke dataset.")
+        asked = [canonical_dataset(d) for d in datasets or [] if canonical_dataset(d) != canonical_dataset(ds)]
+        if asked:
+            notes.append(f"The {'datasets' if len(asked) > 1 else 'dataset'} asked for, {', '.join(asked)}, "
+                         f"{'are' if len(asked) > 1 else 'is'} replaced by the smoke dataset.")
         return Runs("smoke", ensure_runs(configs, smoke_dir(p) / "runs"), preset=p, dataset=str(ds), notes=notes)
-    if dataset is None:
-        raise ConfigError("dataset: name the dataset to train on when steps is given")
+    if not datasets:
+        raise ConfigError("dataset: name the dataset(s) to train on when steps is given")
     protocol = dict(steps=int(steps), eval_every=int(eval_every), eval_episodes=int(eval_episodes),
                     final_evals=int(final_evals), diagnostics_every=int(diagnostics_every),
                     log_every=min(1_000, max(1, int(steps) // 20)), threads=int(threads))
-    configs = [make_config(a, n, dataset, r, s, **protocol) for a, n in variants for r in rhos
-               for s in as_seeds(seeds)]
+    configs = _unique([make_config(a, n, d, r, s, **protocol) for d in datasets for a, n in variants for r in rhos
+                       for s in as_seeds(seeds)])
     recs = ensure_runs(configs, runs_dir, look_in=[results_dir, runs_dir])
-    return Runs("trained", recs, dataset=dataset)
+    return Runs("trained", recs, dataset=label)
 
 
 # --------------------------------------------------------------------------- statistics
@@ -513,14 +525,15 @@ def get_runs(variants: Sequence[tuple[str, str]], *, dataset: str | None, rhos: 
 
 def final_metric(metrics: pd.DataFrame, column: str, fraction: float = 0.1, *, first: bool = False) -> pd.DataFrame:
     """Per run, the mean of ``column`` over the final ``fraction`` of its logged rows (at least one;
-    the first ``fraction`` if ``first``), with the run's algo, q_normalization, variant, rho, seed."""
+    the first ``fraction`` if ``first``), with the run's algo, q_normalization, variant, dataset_name, rho, seed."""
     rows = []
     for run, m in metrics.dropna(subset=[column]).groupby("run", sort=True):
         m = m.sort_values("step")
         n = max(1, int(round(len(m) * fraction)))
         head = m.iloc[0]
         rows.append({"run": run, "algo": head["algo"], "q_normalization": head["q_normalization"],
-                     "variant": head["variant"], "rho": float(head["rho"]), "seed": int(head["seed"]),
+                     "variant": head["variant"], "dataset_name": head.get("dataset_name"), "rho": float(head["rho"]),
+                     "seed": int(head["seed"]),
                      column: float((m[column].head(n) if first else m[column].tail(n)).mean())})
     return pd.DataFrame(rows)
 
@@ -535,6 +548,31 @@ def run_scores(evals: pd.DataFrame) -> pd.DataFrame:
                      "kind": first["kind"], "rho": float(first["rho"]), "seed": int(first["seed"]),
                      "steps": int(first["steps"]), "final_evals": int(first["final_evals"]),
                      "score": results.run_score(ev, int(first["final_evals"]))})
+    return pd.DataFrame(rows)
+
+
+def verdict_text(c: stats.Comparison) -> str:
+    """One line for a claim's verdict, as the chapters and the findings print it:
+    ``supported: +3.1 [1.2, 5.0] points, 3 datasets, 2 of 3 won``."""
+    if not c.tasks:
+        return f"{c.verdict}: no dataset with runs of both"
+    span = f"{len(c.tasks)} dataset{'s' if len(c.tasks) > 1 else ''}"
+    if c.versus_tasks:
+        span += f" against {len(c.versus_tasks)}"
+    seeds = f", {c.min_seeds} seed{'s' if c.min_seeds != 1 else ''} at least"
+    return (f"{c.verdict}: {c.effect:+.1f} [{c.low:+.1f}, {c.high:+.1f}] points, {span}, "
+            f"{c.wins} of {len(c.tasks)} won{seeds}")
+
+
+def verdict_table(claims: Sequence[tuple[str, stats.Comparison]]) -> pd.DataFrame:
+    """The verdicts of ``(claim, comparison)`` pairs, one row each: the claim, what is compared, the
+    effect (mean over datasets of the difference of seed means, normalized points) with its 95%
+    stratified-bootstrap CI, datasets won, the fewest seeds of a cell, the verdict."""
+    rows = []
+    for claim, c in claims:
+        rows.append({"claim": claim, "A − B": f"{c.a} − {c.b}", "datasets": len(c.tasks),
+                     "effect": c.effect, "CI low": c.low, "CI high": c.high, "won": f"{c.wins} of {len(c.tasks)}",
+                     "min seeds": c.min_seeds, "verdict": c.verdict})
     return pd.DataFrame(rows)
 
 

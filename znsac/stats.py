@@ -27,8 +27,9 @@ import pandas as pd
 from znsac.errors import ConfigError
 
 SUPPORTED, NOT_SUPPORTED, UNDECIDED = "supported", "not supported", "not decidable at this budget"
-#: Fewer seeds than this in a cell leave a claim undecided, whatever the interval says.
-MIN_SEEDS = 2
+#: Fewer seeds than this in a cell leave a claim undecided, whatever the interval says: the bootstrap of
+#: two seeds has three possible cell means, too coarse an interval to decide on (the study runs three).
+MIN_SEEDS = 3
 
 
 def interquartile_mean(x: np.ndarray, axis: int = -1) -> np.ndarray | float:
