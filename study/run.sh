@@ -7,7 +7,7 @@
 #   study/run.sh datasets TASK                make TASK's five datasets (data/datasets/, manifest)
 #   study/run.sh sweep GRID DATASETS [ALGOS]  a sweep at the reduced budget into data/results/
 #   study/run.sh pipeline TASK [TASK ...]     per task in turn: behaviour, select, datasets (study/pipeline.py)
-#   study/run.sh queue [FILE]                 the sweeps of study/queue.txt, one after the other
+#   study/run.sh queue [FILE]                 the sweeps of study/queue.txt in its order, re-read after each sweep
 #   study/run.sh status                       where the behaviour runs and the sweeps stand
 #
 # `pipeline` and `queue` run in the background, one core each, and can be started again after a stop:
