@@ -105,3 +105,14 @@ def test_nan_scores_are_dropped_and_a_missing_column_is_named():
     assert stats.aggregate(cells, n_boot=50).set_index("variant").loc["A", "n_runs"] == 5
     with pytest.raises(ConfigError, match="'score'"):
         stats.aggregate(cells.drop(columns="score"))
+
+
+def test_verdict_text_says_why_nothing_was_decided():
+    from znsac import book
+
+    c = stats.compare(table(CELLS), "A", "B")
+    assert book.verdict_text(c).startswith("not supported: -2.5 [") and "2 datasets, 1 of 2 won" in book.verdict_text(c)
+    lonely = stats.compare(table(CELLS), "A", "B", tasks=["t1"], versus_tasks=["t3"])  # t3 has no runs of B
+    assert book.verdict_text(lonely) == "not decidable at this budget: no dataset to set against the 1 with runs of both"
+    none = stats.compare(table({("A", "t1"): [1.0, 2.0, 3.0]}), "A", "B")
+    assert book.verdict_text(none) == "not decidable at this budget: no dataset with runs of both"

@@ -556,6 +556,8 @@ def verdict_text(c: stats.Comparison) -> str:
     ``supported: +3.1 [1.2, 5.0] points, 3 datasets, 2 of 3 won``."""
     if not c.tasks:
         return f"{c.verdict}: no dataset with runs of both"
+    if not math.isfinite(c.effect):  # a contrast whose other side has no dataset with runs of both
+        return f"{c.verdict}: no dataset to set against the {len(c.tasks)} with runs of both"
     span = f"{len(c.tasks)} dataset{'s' if len(c.tasks) > 1 else ''}"
     if c.versus_tasks:
         span += f" against {len(c.versus_tasks)}"
