@@ -310,19 +310,31 @@ def test_behaviour_table_and_curves(tmp_path):
 def test_study_progress_counts_finished_and_shared_runs(tmp_path):
     from znsac import sweep
 
-    assert book.study_progress(tmp_path)["finished"].tolist() == [0, 0, 0, 0]
+    assert book.study_progress(tmp_path)["finished"].tolist() == [0, 0, 0, 0, 0]
     for seed in (0, 1, 2):
         (spec,) = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium", algos="td3_bc", seeds=str(seed))
         spec.out.mkdir(parents=True)
         results.atomic_write_json(spec.out / results.CONFIG_FILE, {"config": spec.config.to_dict(), "meta": {}})
         results.atomic_write_json(spec.out / results.DONE_FILE, {"status": "done", "steps": spec.config.steps})
     p = book.study_progress(tmp_path).set_index("grid", append=True)
-    table1, baselines, ablation, rho = p["finished"].tolist()
-    assert (table1, baselines, rho) == (3, 0, 0)
+    table1, baselines, ablation, rho, alpha_fixed = p["finished"].tolist()
+    assert (table1, baselines, rho, alpha_fixed) == (3, 0, 0, 0)  # a fixed temperature is another run
     assert ablation == 3  # TD3-BC at rho 2.5 on hopper-medium is also the ablation's fixed-lambda TD3-BC
-    assert p["runs"].tolist() == [180, 120, 36, 90]
+    assert p["runs"].tolist() == [180, 120, 36, 90, 18]
     assert p["datasets complete"].tolist()[0] == "0 of 20"
 
+
+
+def test_fixed_temperature_runs_stay_out_of_the_study_unless_asked_for(tmp_path):
+    auto = fake_run(tmp_path / "table1", "znsac_bc", "hopper-medium", 0, 1000, [10.0, 10.0])
+    fixed = fake_run(tmp_path / "alpha_fixed", "znsac_bc", "hopper-medium", 0, 1000, [30.0, 30.0])
+    cfg = json.loads((fixed / results.CONFIG_FILE).read_text())
+    cfg["config"].update(auto_alpha=False, alpha_init=0.2)
+    results.atomic_write_json(fixed / results.CONFIG_FILE, cfg)
+    variant = [("znsac_bc", "zscore")]
+    assert [r.path for r in book.find_study_runs(tmp_path, variant)] == [auto]
+    asked = book.find_study_runs(tmp_path, variant, settings={"auto_alpha": False, "alpha_init": 0.2})
+    assert [r.path for r in asked] == [fixed]
 
 def test_precision_comparison_and_bf16_kept_out_of_the_study(tmp_path):
     for seed, s32, s16 in ((0, 50.0, 52.0), (1, 60.0, 58.0), (2, 40.0, 47.0)):

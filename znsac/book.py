@@ -314,14 +314,22 @@ def _ensure_runs(configs, out_root: Path, look_in, quiet: bool, same_run) -> lis
     return records  # type: ignore[return-value]
 
 
+#: Config fields that side studies change (``znsac.sweep`` grid ``alpha_fixed``): a study number reads
+#: only runs at their defaults, unless a caller asks for other values.
+SIDE_STUDY_FIELDS = ("auto_alpha", "alpha_init")
+
+
 def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str, str]],
                     datasets: Sequence[str] | None = None, rhos: Sequence[float] | None = None,
-                    precision: str | None = "fp32") -> list[results.RunRecord]:
+                    precision: str | None = "fp32", settings: dict | None = None) -> list[results.RunRecord]:
     """The finished runs under ``results_dir`` of the given ``(algo, q_normalization)`` variants,
     on ``datasets`` (canonical names compared; None: any) at ``rhos`` (None: any), trained in
     ``precision`` (default fp32: the bf16 side-by-side runs never enter the study's numbers; None:
-    any). Where one variant, dataset and rho has runs of several budgets, only the largest budget
-    is kept."""
+    any), with ``settings`` (default: the Config defaults of ``SIDE_STUDY_FIELDS``, so that the
+    fixed-temperature runs stay out of Table 1). Where one variant, dataset and rho has runs of
+    several budgets, only the largest budget is kept."""
+    defaults = Config()
+    settings = {name: getattr(defaults, name) for name in SIDE_STUDY_FIELDS} | dict(settings or {})
     want = {(canonical_algo(a, n), n) for a, n in variants}
     ds = None if datasets is None else {canonical_dataset(d) for d in datasets}
     recs = []
@@ -334,6 +342,8 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
         if rhos is not None and c["algo"] not in BASELINES and not any(math.isclose(c["rho"], r) for r in rhos):
             continue
         if precision is not None and c.get("precision", "fp32") != precision:
+            continue
+        if any(c.get(name, getattr(defaults, name)) != value for name, value in settings.items()):
             continue
         recs.append(rec)
     # one record per run: the grids share runs (znsac.sweep.same_run_elsewhere), and a run copied
@@ -821,6 +831,7 @@ STUDY_PARTS: tuple[tuple[str, str, tuple[str, ...] | None], ...] = (
     ("Baselines: IQL and BCQ on the 20 datasets", "table1", ("iql", "bcq")),
     ("Ablation: fixed lambda against the z-score, TD3-BC and SAC-BC", "ablation", None),
     ("rho sweep: SAC-BC with either normalization", "rho_sweep", None),
+    ("Side study: SAC-BC and ZNSAC-BC with the temperature fixed", "alpha_fixed", None),
 )
 
 

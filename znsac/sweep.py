@@ -145,6 +145,9 @@ ABLATION_DATASETS = ("hopper-medium", "halfcheetah-medium-replay", "walker2d-med
 #: TD3-BC's alpha study (sfujim/TD3_BC, alpha in 1..4) and an order of magnitude around 2.5.
 ABLATION_RHOS = (2.5,)
 RHO_SWEEP_RHOS = (0.5, 1.0, 2.5, 5.0, 10.0)
+#: The temperature of the alpha_fixed grid: Spinning Up's SAC default (a fixed alpha = 0.2), of the order of
+#: the 0.42 at which SAC-BC's automatic tuning settles on our hopper-medium.
+FIXED_ALPHA = 0.2
 
 GRIDS: dict[str, Grid] = {
     "table1": Grid("table1", "Table 1: every offline algorithm on every dataset, each with its own settings",
@@ -157,6 +160,11 @@ GRIDS: dict[str, Grid] = {
                       "(SAC-BC with the z-score is ZNSAC-BC), on the ablation's three datasets",
                       algos=("sac_bc",), datasets=ABLATION_DATASETS,
                       q_normalizations=("mean_abs", "zscore"), rhos=RHO_SWEEP_RHOS),
+    "alpha_fixed": Grid("alpha_fixed", "SAC-BC and ZNSAC-BC with the temperature held at alpha = 0.2 (no automatic "
+                        "tuning), rho = 2.5, on the ablation's three datasets: is the temperature's run-away what "
+                        "breaks ZNSAC-BC? (not in the paper)",
+                        algos=("sac_bc",), datasets=ABLATION_DATASETS, q_normalizations=("mean_abs", "zscore"),
+                        rhos=ABLATION_RHOS, fixed=(("auto_alpha", False), ("alpha_init", FIXED_ALPHA))),
     "bf16_check": Grid("bf16_check", "ZNSAC-BC and TD3-BC with bf16 autocast on the ablation's three datasets: "
                        "the side-by-side with Table 1's fp32 runs (same seeds) that bf16 must pass before it "
                        "is used for study numbers",
