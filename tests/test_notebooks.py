@@ -352,3 +352,11 @@ def test_precision_comparison_and_bf16_kept_out_of_the_study(tmp_path):
     assert book.precision_comparison(tmp_path / "fp32").empty
     t = book.compute_table(book.all_records(tmp_path)[1])
     assert sorted(t["precision"]) == ["bf16", "fp32"] and t["runs"].tolist() == [3, 3]
+
+
+def test_study_pages_state_the_budget_beside_the_papers(tmp_path):
+    run = fake_run(tmp_path, "td3_bc", "hopper-medium", 0, 100_000, [1.0, 2.0])
+    runs = book.Runs("study", [results.read_run(run)])
+    assert "budgets: 100,000 steps (the paper: 1,000,000)" in runs.describe()
+    assert "budgets 100k steps, the paper's 1M" in book.source_text(runs)
+    assert "the paper: 1,000,000" in book.banner_html(runs)

@@ -417,7 +417,7 @@ class Runs:
         where = {"study": "committed run records", "smoke": SMOKE_LABEL,
                  "trained": "runs trained or found for the parameters given"}[self.source]
         return (f"{len(self.records)} runs ({where}); datasets: {', '.join(ds)}; "
-                f"budgets: {', '.join(f'{s:,}' for s in steps)} steps")
+                f"budgets: {', '.join(f'{s:,}' for s in steps)} steps (the paper: {Config().steps:,})")
 
     def banner(self):
         """An HTML note saying where the numbers below come from (a warning for a smoke set)."""
@@ -805,7 +805,7 @@ def source_text(runs: Runs) -> str:
     if runs.source == "study":
         steps = sorted({int(r.config['steps']) for r in runs.records})
         return (f"the committed study records ({len(runs.records)} runs; budgets "
-                f"{', '.join(fmt_steps(s) for s in steps)} steps)")
+                f"{', '.join(fmt_steps(s) for s in steps)} steps, the paper's {fmt_steps(Config().steps)})")
     return f"runs made for the parameters given ({len(runs.records)} runs)"
 
 
