@@ -15,6 +15,7 @@ import pytest
 
 from znsac import book, results
 from znsac.config import Config
+from znsac.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((REPO / "notebooks").glob("*.ipynb"))
@@ -360,3 +361,9 @@ def test_study_pages_state_the_budget_beside_the_papers(tmp_path):
     assert "budgets: 100,000 steps (the paper: 1,000,000)" in runs.describe()
     assert "budgets 100k steps, the paper's 1M" in book.source_text(runs)
     assert "the paper: 1,000,000" in book.banner_html(runs)
+
+
+def test_a_misspelled_dataset_is_an_error_not_a_smoke_set(tmp_path):
+    with pytest.raises(ConfigError, match="dataset: dataset name 'hoppr-medium': unknown env 'hoppr'"):
+        book.get_runs([("td3_bc", "mean_abs")], dataset=["hopper-medium", "hoppr-medium"], rhos=[2.5],
+                      results_dir=str(tmp_path))

@@ -493,6 +493,14 @@ def get_runs(variants: Sequence[tuple[str, str]], *, dataset: str | Sequence[str
     """
     variants = [(canonical_algo(a, n), n) for a, n in variants]
     datasets = None if dataset is None else as_list(dataset)
+    for d in datasets or []:  # a name that parses, or a file: a typo must not fall back to a smoke set
+        if not Path(d).expanduser().is_file():
+            from znsac.data import parse_dataset_name
+
+            try:
+                parse_dataset_name(d)
+            except DataError as e:
+                raise ConfigError(f"dataset: {e}") from None
     label = None if datasets is None else ", ".join(map(str, datasets))
     if smoke not in (True, False, "auto"):
         raise ConfigError(f"smoke: must be True, False or 'auto', got {smoke!r}")
