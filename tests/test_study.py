@@ -1,0 +1,89 @@
+"""study/pipeline.py's queue: the order it runs lines in, what it skips and when it stops (all I/O faked)."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SPEC = importlib.util.spec_from_file_location("study_pipeline", REPO / "study" / "pipeline.py")
+
+
+@pytest.fixture
+def pipeline(monkeypatch):
+    mod = importlib.util.module_from_spec(SPEC)
+    SPEC.loader.exec_module(mod)
+    monkeypatch.setattr(mod, "say", lambda msg: None)
+    return mod
+
+
+def fake_study(mod, monkeypatch, made: dict[str, bool], left: dict[tuple, int], train=None):
+    """Datasets made or not; runs left per (grid, dataset); a sweep finishes its line's runs unless
+    ``train`` says otherwise. Returns the list of sweeps called and the sleeps."""
+    calls, sleeps = [], []
+
+    def made_and_missing(grid, patterns):
+        names = [n for n in made if any(n.startswith(p.rstrip("*")) for p in patterns.split(","))]
+        return [n for n in names if made[n]], [n for n in names if not made[n]]
+
+    def runs_left(grid, datasets, algos):
+        return sum(left.get((grid, d), 0) for d in datasets)
+
+    def call(cmd, **kw):
+        grid, datasets = cmd[2], cmd[cmd.index("--datasets") + 1].split(",")
+        calls.append((grid, tuple(datasets)))
+        for d in datasets:
+            left[(grid, d)] = train(grid, d) if train else 0
+        return 0
+
+    def sleep(s):
+        sleeps.append(s)
+        if len(sleeps) > 1:  # the data job made everything while the queue waited
+            for n in made:
+                made[n] = True
+
+    monkeypatch.setattr(mod, "_made_and_missing", made_and_missing)
+    monkeypatch.setattr(mod, "_runs_left", runs_left)
+    monkeypatch.setattr(mod.subprocess, "call", call)
+    monkeypatch.setattr(mod.time, "sleep", sleep)
+    return calls, sleeps
+
+
+def test_queue_runs_lines_in_order_on_made_datasets_and_waits_for_the_rest(pipeline, monkeypatch, tmp_path):
+    q = tmp_path / "queue.txt"
+    q.write_text("# comment\ntable1 hopper-medium a\nbf16_check walker2d-medium\ntable1 hopper-* a,b\n")
+    made = {"hopper-medium": True, "hopper-random": True, "walker2d-medium": False}
+    left = {("table1", "hopper-medium"): 3, ("table1", "hopper-random"): 3, ("bf16_check", "walker2d-medium"): 6}
+    calls, sleeps = fake_study(pipeline, monkeypatch, made, left)
+    pipeline.queue(q)
+    # the walker2d line waits; the hopper-* line runs on what is made; once walker2d is made it runs too
+    assert calls == [("table1", ("hopper-medium",)), ("table1", ("hopper-medium", "hopper-random")),
+                     ("bf16_check", ("walker2d-medium",))]  # a line names all its made datasets; the sweep skips done runs
+    assert len(sleeps) == 2
+
+
+def test_a_line_that_keeps_runs_left_is_not_retried_and_the_queue_ends(pipeline, monkeypatch, tmp_path):
+    q = tmp_path / "queue.txt"
+    q.write_text("table1 hopper-medium a\nablation hopper-medium\n")
+    made = {"hopper-medium": True}
+    left = {("table1", "hopper-medium"): 3, ("ablation", "hopper-medium"): 2}
+    calls, sleeps = fake_study(pipeline, monkeypatch, made, left,
+                               train=lambda grid, d: 1 if grid == "table1" else 0)  # a run of table1 fails
+    pipeline.queue(q)
+    assert calls == [("table1", ("hopper-medium",)), ("ablation", ("hopper-medium",))] and sleeps == []
+
+
+def test_the_file_is_read_again_after_every_sweep(pipeline, monkeypatch, tmp_path):
+    q = tmp_path / "queue.txt"
+    q.write_text("table1 hopper-medium a\n")
+    made = {"hopper-medium": True, "hopper-random": True}
+    left = {("table1", "hopper-medium"): 3, ("rho_sweep", "hopper-random"): 9}
+
+    def train(grid, d):
+        if grid == "table1":  # edited while the first sweep ran
+            q.write_text("rho_sweep hopper-random\ntable1 hopper-medium a\n")
+        return 0
+
+    calls, _ = fake_study(pipeline, monkeypatch, made, left, train=train)
+    pipeline.queue(q)
+    assert calls == [("table1", ("hopper-medium",)), ("rho_sweep", ("hopper-random",))]
