@@ -367,3 +367,16 @@ def test_a_misspelled_dataset_is_an_error_not_a_smoke_set(tmp_path):
     with pytest.raises(ConfigError, match="dataset: dataset name 'hoppr-medium': unknown env 'hoppr'"):
         book.get_runs([("td3_bc", "mean_abs")], dataset=["hopper-medium", "hoppr-medium"], rhos=[2.5],
                       results_dir=str(tmp_path))
+
+
+def test_precision_verdict_waits_for_every_pair_of_the_grid():
+    from znsac import sweep
+
+    grid = sweep.GRIDS["bf16_check"]
+    pairs = [(book.ALGO_LABELS[a], book.canonical_dataset(d)) for a in grid.algos for d in grid.datasets]
+    rows = pd.DataFrame([{"algorithm": a, "dataset": d, "inside fp32 range": True} for a, d in pairs])
+    assert book.precision_verdict(rows) == "every row inside the fp32 range: bf16 passes on these runs"
+    assert book.precision_verdict(rows.iloc[:1]).startswith("not decided yet: the 1 rows with runs lie inside")
+    assert f"{len(pairs) - 1} of the grid's {len(pairs)}" in book.precision_verdict(rows.iloc[:1])
+    one_out = rows.assign(**{"inside fp32 range": [False] + [True] * (len(rows) - 1)})
+    assert book.precision_verdict(one_out.iloc[:2]) == "1 of 2 rows outside the fp32 range: bf16 does not pass"

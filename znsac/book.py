@@ -623,6 +623,24 @@ def precision_comparison(results_dir: str | os.PathLike = DEFAULT_RESULTS) -> pd
     return pd.DataFrame(rows)
 
 
+def precision_verdict(cmp: pd.DataFrame) -> str:
+    """The bf16 side-by-side's verdict from ``precision_comparison``: bf16 passes only when every
+    (algorithm, dataset) pair of the ``bf16_check`` grid has runs and every row lies inside the fp32
+    range; one row outside fails it; otherwise it is not decided yet."""
+    from znsac import sweep
+
+    grid = sweep.GRIDS["bf16_check"]
+    wanted = {(ALGO_LABELS.get(a, a), canonical_dataset(d)) for a in grid.algos for d in grid.datasets}
+    have = set(zip(cmp["algorithm"], cmp["dataset"])) & wanted if not cmp.empty else set()
+    outside = int((~cmp["inside fp32 range"].astype(bool)).sum()) if not cmp.empty else 0
+    if outside:
+        return f"{outside} of {len(cmp)} rows outside the fp32 range: bf16 does not pass"
+    if len(have) < len(wanted):
+        return (f"not decided yet: the {len(cmp)} rows with runs lie inside the fp32 range; {len(wanted) - len(have)} "
+                f"of the grid's {len(wanted)} algorithm-dataset pairs have no bf16 runs yet")
+    return "every row inside the fp32 range: bf16 passes on these runs"
+
+
 def fmt(x: float, digits: int = 1) -> str:
     """A number as the book prints it: fixed digits, an en dash for NaN."""
     if x is None or (isinstance(x, float) and math.isnan(x)):
