@@ -51,6 +51,8 @@ def test_aggregate_ranks_the_better_variant_first():
              ("C", "t1"): [2.0, 2.0], ("C", "t2"): [5.0, 5.0]}
     agg = stats.aggregate(table(cells), n_boot=200).set_index("variant")["mean_rank"]
     assert agg.to_dict() == {"A": 1.0, "B": 3.0, "C": 2.0}
+    ranks = stats.dataset_ranks(table(cells), ["C", "A", "B"])
+    assert list(ranks.columns) == ["C", "A", "B"] and ranks.loc["t1"].tolist() == [2.0, 1.0, 3.0]
 
 
 def test_compare_effect_interval_and_verdict():

@@ -86,6 +86,16 @@ def common_tasks(per_run: pd.DataFrame, variants: Sequence[str], by: str = "vari
     return sorted(t for t, vs in have.items() if set(variants) <= vs)
 
 
+def dataset_ranks(per_run: pd.DataFrame, variants: Sequence[str], *, by: str = "variant",
+                  task: str = "dataset_name", score: str = "score") -> pd.DataFrame:
+    """Each variant's rank by its seed-mean score on every dataset that all ``variants`` have runs on
+    (1 = best, ties averaged): one row per dataset, one column per variant."""
+    per_run = _check(per_run, by, task, score)
+    sub = per_run[per_run[task].isin(common_tasks(per_run, variants, by, task)) & per_run[by].isin(variants)]
+    means = sub.groupby([task, by])[score].mean().unstack(by).reindex(columns=list(variants))
+    return means.rank(axis=1, ascending=False, method="average")
+
+
 def aggregate(per_run: pd.DataFrame, *, by: str = "variant", task: str = "dataset_name", score: str = "score",
               variants: Sequence[str] | None = None, confidence: float = 0.95, n_boot: int = 2_000,
               seed: int = 0) -> pd.DataFrame:
@@ -108,8 +118,7 @@ def aggregate(per_run: pd.DataFrame, *, by: str = "variant", task: str = "datase
         return pd.DataFrame(columns=columns)
     sub = per_run[per_run[task].isin(tasks) & per_run[by].isin(variants)]
     draws = _resample(_cells(sub, by, task, score), n_boot, seed)
-    cell_means = pd.DataFrame({v: [draws[(v, t)][0].mean() for t in tasks] for v in variants}, index=tasks)
-    ranks = cell_means.rank(axis=1, ascending=False, method="average").mean()
+    ranks = dataset_ranks(sub, variants, by=by, task=task, score=score).mean()
     rows = []
     for v in variants:
         pooled = np.concatenate([draws[(v, t)] for t in tasks], axis=1)  # (n_boot, runs)
@@ -151,11 +160,6 @@ class Comparison:
     min_seeds: int                 # the fewest seeds of any cell used
     verdict: str
     per_task: pd.DataFrame = field(repr=False)  # task, mean_a, mean_b, diff
-
-    def row(self) -> dict:
-        return {"a": self.a, "b": self.b, "datasets": len(self.tasks), "versus datasets": len(self.versus_tasks),
-                "effect": self.effect, "CI low": self.low, "CI high": self.high, "wins": self.wins,
-                "min seeds": self.min_seeds, "verdict": self.verdict}
 
 
 def compare(per_run: pd.DataFrame, a: str, b: str, *, by: str = "variant", task: str = "dataset_name",
