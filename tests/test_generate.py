@@ -5,6 +5,8 @@ Everything runs on a tiny behaviour run (hidden 8, 1000 env steps) made once per
 
 import json
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -13,7 +15,7 @@ import torch
 import znsac.generate as gen
 from znsac.config import Config
 from znsac.data import array_hash, load_d4rl
-from znsac.errors import ConfigError, DataError
+from znsac.errors import ConfigError, DataError, RunError
 from znsac.networks import TanhGaussianActor, make_generators
 
 torch.set_num_threads(1)
@@ -142,6 +144,27 @@ class TestTrainBehaviour:
             gen.train_behaviour("hopper", d, env_steps=1000, seed=1, **RUN)
         with pytest.raises(ConfigError, match="online SAC"):
             gen.train_behaviour("hopper", tmp_path / "x", config=Config(algo="td3_bc"), progress=False)
+
+    def test_refuses_a_run_another_process_is_training(self, runs, tmp_path):
+        d = tmp_path / "busy"
+        shutil.copytree(runs["root"] / "straight", d)
+        files = lambda: {p.name: p.read_bytes() for p in d.iterdir()  # noqa: E731
+                         if p.is_file() and p.name != gen.BEHAVIOUR_LOCK_FILE}
+        before = files()
+        holder = subprocess.Popen([sys.executable, "-c", (
+            "import sys, time; from znsac.results import try_lock; "
+            f"f = try_lock({str(d / gen.BEHAVIOUR_LOCK_FILE)!r}); print('held', flush=True); time.sleep(60)")],
+            stdout=subprocess.PIPE, text=True)
+        try:
+            assert holder.stdout.readline().strip() == "held"
+            with pytest.raises(RunError, match="another process is training"):
+                gen.train_behaviour("hopper", d, env_steps=1100, seed=0, **RUN)
+        finally:
+            holder.kill()
+            holder.wait()
+        assert files() == before  # nothing of the run was touched
+        out = gen.train_behaviour("hopper", d, env_steps=1000, seed=0, **RUN)  # the holder died: free again
+        assert out["resumed_from"] == 1000
 
 
 # ------------------------------------------------------------------------------- selection

@@ -60,6 +60,7 @@ import torch
 from znsac.errors import ConfigError, DataError, RunError
 from znsac.evaluate import LockstepEnvs, actor_act_fn, evaluate_policy
 from znsac.networks import TanhGaussianActor, make_generators, tanh_gaussian_log_prob
+from znsac.results import try_lock
 
 #: Bumped whenever a change makes the same inputs give different arrays.
 GENERATOR_VERSION = "1"
@@ -81,6 +82,7 @@ SELECT_SEED = 1_000_000_000     # re-evaluation of the candidate snapshots
 REFERENCE_SEED = 1_100_000_000  # the 100-episode reference returns
 
 RUN_FILE, PROGRESS_FILE, CHECKPOINT_FILE = "run.json", "progress.csv", "checkpoint.ckpt"
+BEHAVIOUR_LOCK_FILE = ".behaviour.lock"  # held (flock) by the process training the run
 PROGRESS_COLUMNS = ("env_step", "updates", "episodes", "return_sampled", "std_sampled",
                     "return_det", "std_det", "wall_s", "snapshot")
 BEHAVIOUR_FILE = "behaviour.json"
@@ -376,6 +378,8 @@ def train_behaviour(
 
     Raises:
       ConfigError: a bad argument, or ``out_dir`` holds a different run (task, seed, config).
+      RunError: another process is training into ``out_dir`` now (it holds ``BEHAVIOUR_LOCK_FILE``
+        there, an ``flock`` that ends with its process), or a checkpoint's episode does not replay.
     """
     from tqdm.auto import tqdm
 
@@ -397,137 +401,144 @@ def train_behaviour(
     _set_threads(threads)
     out = Path(out_dir)
     (out / "snapshots").mkdir(parents=True, exist_ok=True)
-    env_kwargs = dict(env_kwargs or {})
-    run = {"task": info.env, "env_id": info.gym_id, "env_kwargs": env_kwargs, "seed": int(seed),
-           "start_steps": int(start_steps), "buffer_size": int(buffer_size),
-           "eval_episodes": int(eval_episodes), "config": config.to_dict(),
-           "generator_version": GENERATOR_VERSION}
-    run_path = out / RUN_FILE
-    if run_path.is_file():
-        old = json.loads(run_path.read_text())
-        if isinstance(old.get("config"), dict):
-            old["config"] = Config.canonical(old["config"])  # fields added since take their defaults
-        differs = [k for k in run if k != "generator_version" and old.get(k) != run[k]]
-        if differs:
-            raise ConfigError(f"out_dir: {out} holds a different run ({', '.join(differs)} differ); "
-                              f"use another out_dir")
-    _write_json(run_path, {**run, "env_steps": int(env_steps), "versions": versions()})
-
-    agent = make_agent(config, info.obs_dim, info.act_dim, seeds=[int(seed)], device="cpu")
-    envs = LockstepEnvs(info.gym_id, 1, env_kwargs)
-    buffer = ReplayBuffer(info.obs_dim, info.act_dim, buffer_size)
-    rng = np.random.default_rng([int(seed), 7])  # random actions and minibatch indices
-    env_step = updates = episode = 0
-    episode_start = 0
-    episodes: list[tuple[int, int, int, bool, float]] = []  # (seed, start, length, terminated, return)
-    wall_before = 0.0
-    resumed_from = None
-
-    ckpt_path = out / CHECKPOINT_FILE
-    progress_path = out / PROGRESS_FILE
-    if ckpt_path.is_file():
-        ckpt = torch.load(ckpt_path, weights_only=False)
-        agent.load_state_dict(ckpt["agent"])
-        buffer.load(ckpt["buffer"])
-        rng.bit_generator.state = ckpt["rng"]
-        env_step, updates, episode = ckpt["env_step"], ckpt["updates"], ckpt["episode"]
-        episode_start, wall_before = ckpt["episode_start"], ckpt["wall_s"]
-        episodes = [tuple(e) for e in ckpt["episodes"]]
-        resumed_from = env_step
-        _write_progress(progress_path, [r for r in _read_progress(progress_path)
-                                        if int(r["env_step"]) <= env_step])
-    else:
-        progress_path.unlink(missing_ok=True)
-
-    # (re)start the episode in progress: replay its recorded actions from its reset seed
-    obs = envs.reset(0, train_episode_seed(seed, episode))
-    ep_return = 0.0
-    if env_step > episode_start:
-        for row in buffer.rows(episode_start, env_step):
-            obs, reward, _, _ = envs.step(0, buffer.action[row])
-            ep_return += reward
-        if not np.array_equal(obs.astype(np.float32), buffer.next_obs[(env_step - 1) % buffer.capacity]):
-            raise RunError(f"{ckpt_path}: replaying the episode in progress did not reproduce its "
-                           f"last observation (different MuJoCo build?)")
-
-    def checkpoint():
-        state = {"agent": agent.state_dict(), "buffer": buffer.state(), "rng": rng.bit_generator.state,
-                 "env_step": env_step, "updates": updates, "episode": episode,
-                 "episode_start": episode_start, "episodes": episodes,
-                 "wall_s": wall_before + (time.perf_counter() - t0), "run": run}
-        _atomic_write(ckpt_path, lambda tmp: torch.save(state, tmp))
-
-    def evaluate_and_snapshot():
-        snap = out / "snapshots" / f"step_{env_step:07d}.npz"
-        save_policy(snap, agent.actor)
-        eval_seed = int(seed) * 1_000_000 + EVAL_SEED_OFFSET
-        was_training = agent.actor.training
-        agent.actor.eval()
-        sampled = evaluate_policy(actor_act_fn(agent.actor, deterministic=False, seed=eval_seed),
-                                  info.gym_id, eval_episodes, eval_seed, env_kwargs=env_kwargs)
-        det = evaluate_policy(actor_act_fn(agent.actor, deterministic=True), info.gym_id,
-                              eval_episodes, eval_seed, env_kwargs=env_kwargs)
-        agent.actor.train(was_training)
-        row = {"env_step": env_step, "updates": updates, "episodes": len(episodes),
-               "return_sampled": f"{sampled.mean():.3f}", "std_sampled": f"{sampled.std():.3f}",
-               "return_det": f"{det.mean():.3f}", "std_det": f"{det.std():.3f}",
-               "wall_s": f"{wall_before + time.perf_counter() - t0:.1f}",
-               "snapshot": snap.relative_to(out).as_posix()}
-        _append_progress(progress_path, row)
-        return float(sampled.mean()), float(det.mean())
-
-    t0 = time.perf_counter()
-    update_time, session_updates = 0.0, 0
-    bar = tqdm(total=env_steps, initial=min(env_step, env_steps), unit="step", disable=not progress,
-               dynamic_ncols=True, smoothing=0.05, mininterval=2.0, desc=f"sac {info.env} s{seed}")
-    last_eval = (math.nan, math.nan)
-    last_return = episodes[-1][4] if episodes else math.nan
+    lock = try_lock(out / BEHAVIOUR_LOCK_FILE, tries=1)
+    if lock is None:
+        raise RunError(f"out_dir: another process is training {out} (it holds {out / BEHAVIOUR_LOCK_FILE}); "
+                       f"wait for it to end or use another out_dir")
     try:
-        while env_step < env_steps:
-            if env_step < start_steps:
-                action = rng.uniform(-1.0, 1.0, info.act_dim).astype(np.float32)
-            else:
-                with torch.no_grad():
-                    x = torch.as_tensor(obs, dtype=torch.float32).view(1, 1, -1)
-                    action = agent.act(x, deterministic=False).view(-1).numpy().astype(np.float32)
-            next_obs, reward, terminated, truncated = envs.step(0, action)
-            buffer.add(obs.astype(np.float32), action, reward, next_obs.astype(np.float32), terminated)
-            env_step += 1
-            ep_return += reward
-            obs = next_obs
-            if env_step >= start_steps:
-                tu = time.perf_counter()
-                agent.update(buffer.sample(rng, config.batch_size))
-                update_time += time.perf_counter() - tu
-                updates += 1
-                session_updates += 1
-            if terminated or truncated:
-                episodes.append((train_episode_seed(seed, episode), episode_start,
-                                 env_step - episode_start, bool(terminated), float(ep_return)))
-                last_return = ep_return
-                episode += 1
-                episode_start = env_step
-                obs = envs.reset(0, train_episode_seed(seed, episode))
-                ep_return = 0.0
-            if eval_every and env_step % eval_every == 0:
-                last_eval = evaluate_and_snapshot()
-            if (checkpoint_every and env_step % checkpoint_every == 0) or env_step == env_steps:
-                checkpoint()
-            if progress and env_step % 200 == 0:
-                bar.update(200)
-                bar.set_postfix(ret=f"{last_return:.0f}", eval_s=f"{last_eval[0]:.0f}",
-                                eval_d=f"{last_eval[1]:.0f}",
-                                upd_s=f"{session_updates / max(update_time, 1e-9):.0f}", refresh=False)
+        env_kwargs = dict(env_kwargs or {})
+        run = {"task": info.env, "env_id": info.gym_id, "env_kwargs": env_kwargs, "seed": int(seed),
+               "start_steps": int(start_steps), "buffer_size": int(buffer_size),
+               "eval_episodes": int(eval_episodes), "config": config.to_dict(),
+               "generator_version": GENERATOR_VERSION}
+        run_path = out / RUN_FILE
+        if run_path.is_file():
+            old = json.loads(run_path.read_text())
+            if isinstance(old.get("config"), dict):
+                old["config"] = Config.canonical(old["config"])  # fields added since take their defaults
+            differs = [k for k in run if k != "generator_version" and old.get(k) != run[k]]
+            if differs:
+                raise ConfigError(f"out_dir: {out} holds a different run ({', '.join(differs)} differ); "
+                                  f"use another out_dir")
+        _write_json(run_path, {**run, "env_steps": int(env_steps), "versions": versions()})
+
+        agent = make_agent(config, info.obs_dim, info.act_dim, seeds=[int(seed)], device="cpu")
+        envs = LockstepEnvs(info.gym_id, 1, env_kwargs)
+        buffer = ReplayBuffer(info.obs_dim, info.act_dim, buffer_size)
+        rng = np.random.default_rng([int(seed), 7])  # random actions and minibatch indices
+        env_step = updates = episode = 0
+        episode_start = 0
+        episodes: list[tuple[int, int, int, bool, float]] = []  # (seed, start, length, terminated, return)
+        wall_before = 0.0
+        resumed_from = None
+
+        ckpt_path = out / CHECKPOINT_FILE
+        progress_path = out / PROGRESS_FILE
+        if ckpt_path.is_file():
+            ckpt = torch.load(ckpt_path, weights_only=False)
+            agent.load_state_dict(ckpt["agent"])
+            buffer.load(ckpt["buffer"])
+            rng.bit_generator.state = ckpt["rng"]
+            env_step, updates, episode = ckpt["env_step"], ckpt["updates"], ckpt["episode"]
+            episode_start, wall_before = ckpt["episode_start"], ckpt["wall_s"]
+            episodes = [tuple(e) for e in ckpt["episodes"]]
+            resumed_from = env_step
+            _write_progress(progress_path, [r for r in _read_progress(progress_path)
+                                            if int(r["env_step"]) <= env_step])
+        else:
+            progress_path.unlink(missing_ok=True)
+
+        # (re)start the episode in progress: replay its recorded actions from its reset seed
+        obs = envs.reset(0, train_episode_seed(seed, episode))
+        ep_return = 0.0
+        if env_step > episode_start:
+            for row in buffer.rows(episode_start, env_step):
+                obs, reward, _, _ = envs.step(0, buffer.action[row])
+                ep_return += reward
+            if not np.array_equal(obs.astype(np.float32), buffer.next_obs[(env_step - 1) % buffer.capacity]):
+                raise RunError(f"{ckpt_path}: replaying the episode in progress did not reproduce its "
+                               f"last observation (different MuJoCo build?)")
+
+        def checkpoint():
+            state = {"agent": agent.state_dict(), "buffer": buffer.state(), "rng": rng.bit_generator.state,
+                     "env_step": env_step, "updates": updates, "episode": episode,
+                     "episode_start": episode_start, "episodes": episodes,
+                     "wall_s": wall_before + (time.perf_counter() - t0), "run": run}
+            _atomic_write(ckpt_path, lambda tmp: torch.save(state, tmp))
+
+        def evaluate_and_snapshot():
+            snap = out / "snapshots" / f"step_{env_step:07d}.npz"
+            save_policy(snap, agent.actor)
+            eval_seed = int(seed) * 1_000_000 + EVAL_SEED_OFFSET
+            was_training = agent.actor.training
+            agent.actor.eval()
+            sampled = evaluate_policy(actor_act_fn(agent.actor, deterministic=False, seed=eval_seed),
+                                      info.gym_id, eval_episodes, eval_seed, env_kwargs=env_kwargs)
+            det = evaluate_policy(actor_act_fn(agent.actor, deterministic=True), info.gym_id,
+                                  eval_episodes, eval_seed, env_kwargs=env_kwargs)
+            agent.actor.train(was_training)
+            row = {"env_step": env_step, "updates": updates, "episodes": len(episodes),
+                   "return_sampled": f"{sampled.mean():.3f}", "std_sampled": f"{sampled.std():.3f}",
+                   "return_det": f"{det.mean():.3f}", "std_det": f"{det.std():.3f}",
+                   "wall_s": f"{wall_before + time.perf_counter() - t0:.1f}",
+                   "snapshot": snap.relative_to(out).as_posix()}
+            _append_progress(progress_path, row)
+            return float(sampled.mean()), float(det.mean())
+
+        t0 = time.perf_counter()
+        update_time, session_updates = 0.0, 0
+        bar = tqdm(total=env_steps, initial=min(env_step, env_steps), unit="step", disable=not progress,
+                   dynamic_ncols=True, smoothing=0.05, mininterval=2.0, desc=f"sac {info.env} s{seed}")
+        last_eval = (math.nan, math.nan)
+        last_return = episodes[-1][4] if episodes else math.nan
+        try:
+            while env_step < env_steps:
+                if env_step < start_steps:
+                    action = rng.uniform(-1.0, 1.0, info.act_dim).astype(np.float32)
+                else:
+                    with torch.no_grad():
+                        x = torch.as_tensor(obs, dtype=torch.float32).view(1, 1, -1)
+                        action = agent.act(x, deterministic=False).view(-1).numpy().astype(np.float32)
+                next_obs, reward, terminated, truncated = envs.step(0, action)
+                buffer.add(obs.astype(np.float32), action, reward, next_obs.astype(np.float32), terminated)
+                env_step += 1
+                ep_return += reward
+                obs = next_obs
+                if env_step >= start_steps:
+                    tu = time.perf_counter()
+                    agent.update(buffer.sample(rng, config.batch_size))
+                    update_time += time.perf_counter() - tu
+                    updates += 1
+                    session_updates += 1
+                if terminated or truncated:
+                    episodes.append((train_episode_seed(seed, episode), episode_start,
+                                     env_step - episode_start, bool(terminated), float(ep_return)))
+                    last_return = ep_return
+                    episode += 1
+                    episode_start = env_step
+                    obs = envs.reset(0, train_episode_seed(seed, episode))
+                    ep_return = 0.0
+                if eval_every and env_step % eval_every == 0:
+                    last_eval = evaluate_and_snapshot()
+                if (checkpoint_every and env_step % checkpoint_every == 0) or env_step == env_steps:
+                    checkpoint()
+                if progress and env_step % 200 == 0:
+                    bar.update(200)
+                    bar.set_postfix(ret=f"{last_return:.0f}", eval_s=f"{last_eval[0]:.0f}",
+                                    eval_d=f"{last_eval[1]:.0f}",
+                                    upd_s=f"{session_updates / max(update_time, 1e-9):.0f}", refresh=False)
+        finally:
+            bar.close()
+            envs.close()
+        if resumed_from is not None and resumed_from >= env_steps:
+            wall = wall_before
+        else:
+            wall = wall_before + time.perf_counter() - t0
+        return {"env_step": env_step, "updates": updates, "episodes": len(episodes), "wall_s": wall,
+                "updates_per_s": session_updates / update_time if update_time else math.nan,
+                "resumed_from": resumed_from, "out_dir": str(out)}
     finally:
-        bar.close()
-        envs.close()
-    if resumed_from is not None and resumed_from >= env_steps:
-        wall = wall_before
-    else:
-        wall = wall_before + time.perf_counter() - t0
-    return {"env_step": env_step, "updates": updates, "episodes": len(episodes), "wall_s": wall,
-            "updates_per_s": session_updates / update_time if update_time else math.nan,
-            "resumed_from": resumed_from, "out_dir": str(out)}
+        lock.close()
 
 
 def load_run(run_dir: str | os.PathLike) -> dict[str, Any]:

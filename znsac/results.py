@@ -21,11 +21,13 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import fcntl
 import io
 import json
 import os
 import subprocess
 import tempfile
+import time
 from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -80,6 +82,25 @@ def remove_stale_temp_files(directory: str | os.PathLike) -> list[Path]:
                 p.unlink()
                 removed.append(p)
     return removed
+
+
+def try_lock(path: str | os.PathLike, shared: bool = False, tries: int = 5):
+    """An open file holding ``flock`` on ``path`` (created, with its directory), or None if another
+    process holds it after ``tries`` attempts 0.1 s apart. The lock lasts until the file is closed or
+    its process dies (a killed process never leaves a stale lock)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    f = open(path, "a+")
+    mode = (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB
+    for i in range(tries):
+        try:
+            fcntl.flock(f, mode)
+            return f
+        except BlockingIOError:
+            if i + 1 < tries:
+                time.sleep(0.1)
+    f.close()
+    return None
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:

@@ -436,20 +436,9 @@ def _now() -> str:
 
 def _try_lock(run_dir: Path, shared: bool = False, tries: int = 5):
     """An open file holding ``flock`` on the run's lock file, or None if another process holds it."""
-    import fcntl
+    from znsac.results import try_lock
 
-    run_dir.mkdir(parents=True, exist_ok=True)
-    f = open(run_dir / LOCK_FILE, "a+")
-    mode = (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB
-    for i in range(tries):
-        try:
-            fcntl.flock(f, mode)
-            return f
-        except BlockingIOError:
-            if i + 1 < tries:
-                time.sleep(0.1)
-    f.close()
-    return None
+    return try_lock(run_dir / LOCK_FILE, shared=shared, tries=tries)
 
 
 def is_running(run_dir: str | os.PathLike) -> bool:
