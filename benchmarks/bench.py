@@ -487,13 +487,14 @@ def bench_generation(args, report: dict) -> list[dict]:
                      "raw_steps_per_s": raw,
                      "note": f"{simulated} transitions simulated in {s:.1f} s ({kept} kept: whole episodes up to size); "
                              f"one env's raw physics here: {raw:.0f} steps/s; cProfile of collect ({small} lanes): {top}"})
-    # the same collection in one process per core (znsac data make --workers), start-up included
+    # the same collection in one process per core (znsac data make --workers), start-up included, at the
+    # size `znsac data make` makes (1M transitions, D4RL's), against the same in one process
     workers = os.cpu_count() or 1
     if workers > 1:
         env, env_id, kwargs = PIPELINE_ENVS[0]
         obs_dim, act_dim = SHAPES[env]
         actor = TanhGaussianActor(make_generators([0]), obs_dim, act_dim)
-        size = 200_000 if not args.tiny else 2_000
+        size = 1_000_000 if not args.tiny else 2_000
         t = time.perf_counter()
         one = collect(env, "medium", size, seed=0, actor=actor, n_envs=lanes, env_kwargs=kwargs)
         s1 = time.perf_counter() - t

@@ -324,6 +324,17 @@ class TestMakeDataset:
                                behaviour_dir=behaviour["dir"], manifest=None, n_envs=3, workers=2)
         assert gen.sha256_file(two) == gen.sha256_file(datasets["paths"][kind])
 
+    def test_workers_simulate_no_episode_beyond_the_need_when_lengths_are_fixed(self):
+        # every episode 40 steps (no termination, a 40-step limit): 10 episodes make 400 steps, and the
+        # blocks handed out stop at episode 10 (the last block cut to what is still needed)
+        kwargs = {"terminate_when_unhealthy": False, "max_episode_steps": 40}
+        done = gen._collect_parallel("hopper", "random", 400, 0, None, 3, kwargs, 2, None)
+        assert sorted(done) == list(range(10))
+        assert all(e.length == 40 for e in done.values())
+        one = gen.collect("hopper", "random", 400, n_envs=3, env_kwargs=kwargs)
+        two = gen.collect("hopper", "random", 400, n_envs=3, env_kwargs=kwargs, workers=2)
+        assert all(np.array_equal(one[k], two[k]) for k in one) and one["rewards"].shape == (400,)
+
     def test_workers_must_be_positive(self):
         with pytest.raises(ConfigError, match="workers: must be an integer >= 1, got 0"):
             gen.collect("hopper", "random", 100, workers=0)

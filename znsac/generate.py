@@ -1000,14 +1000,14 @@ def _collect_parallel(task: str, kind: str, size: int, seed: int, actor: TanhGau
     next_first, prefix_end, prefix_steps = 0, 0, 0
     block = n_envs  # episodes per block: a first guess, then sized from the mean episode length
 
-    def hand_out(conn) -> None:
+    def hand_out(conn, n: int) -> None:
         nonlocal next_first
-        conn.send((next_first, next_first + block))
-        next_first += block
+        conn.send((next_first, next_first + n))
+        next_first += n
 
     try:
         for conn in conns:
-            hand_out(conn)
+            hand_out(conn, block)
         busy, idle = set(conns), []
         while True:
             for conn in wait(list(busy)):
@@ -1027,18 +1027,22 @@ def _collect_parallel(task: str, kind: str, size: int, seed: int, actor: TanhGau
                     prefix_end += 1
                 if prefix_steps >= size:
                     return done
-                mean_len = sum(e.length for e in done.values()) / len(done)
+                lengths = np.array([e.length for e in done.values()], dtype=np.float64)
+                mean_len, sd_len = float(lengths.mean()), float(lengths.std())
                 block = max(n_envs, int(math.ceil(size / (8 * workers * mean_len) / n_envs)) * n_envs)
-                # episodes probably still needed; blocks in flight may already hold them: then wait
-                needed = prefix_end + (size - prefix_steps) / mean_len
-                if next_first < 1.1 * needed + n_envs:
-                    hand_out(conn)
+                # the episodes still needed after the prefix, with a margin of two standard deviations of
+                # their summed length (none when every episode is as long); blocks in flight may hold them
+                remaining = size - prefix_steps
+                needed = prefix_end + (remaining + 2.0 * sd_len * math.sqrt(remaining / mean_len)) / mean_len
+                want = math.ceil(needed) - next_first
+                if want > 0:
+                    hand_out(conn, min(block, want))  # the last block only as large as still needed
                     busy.add(conn)
                 else:
                     idle.append(conn)
             if not busy:  # the guess fell short: more episodes after all
                 for conn in idle:
-                    hand_out(conn)
+                    hand_out(conn, block)
                 busy, idle = set(idle), []
     finally:
         for conn in conns:
