@@ -616,9 +616,12 @@ def obstacle_notes(step_rows: list[dict], fig_rows: list[dict], report: dict) ->
         notes.append(
             f"K=8 {prec}: in the profile of the SAC-BC K=8 step the time goes to {parts}. Its matmuls take "
             f"{ms['matmul']:.2f} ms per agent-step against the baseline's {bms['matmul']:.2f} ms"
-            + (" (the same FLOPs at the same per-matmul speed: stacking removes per-op overhead -- the baseline's "
-               f"'other' {bms['other']:.2f} ms is {ms['other']:.2f} ms stacked -- not matmul time)" if prec == "fp32"
-               else " (AMX bf16)")
+            + ((" (the same FLOPs at about the same per-matmul speed" if ms["matmul"] <= 1.15 * bms["matmul"] else
+                f" (the same FLOPs; under the profiler the stacked baddbmm reads "
+                f"{ms['matmul'] / max(bms['matmul'], 1e-9):.1f}x slower than the baseline's mm, which the timed "
+                "rows above, not the profile, measure")
+               + f": stacking removes per-op overhead -- the baseline's 'other' {bms['other']:.2f} ms is "
+               f"{ms['other']:.2f} ms stacked -- not matmul time)" if prec == "fp32" else " (AMX bf16)")
             + f"; with everything but the matmuls removed the speedup would be {ceiling:.1f}x. Median roofline "
             f"fraction of the K=8 rows: {100 * roof:.0f}%. "
             + ("What is left besides the matmuls is memory traffic over the (2K, 256, 256) activations (ReLU "
