@@ -54,8 +54,14 @@ case "${1:-}" in
     echo "queue: pid $!, log $RUNS/logs/queue.log" ;;
   status)
     for d in "$RUNS"/behaviour/*/; do
-      [ -f "$d/progress.csv" ] && tail -n 1 "$d/progress.csv" | awk -F, -v run="$(basename "$d")" \
-        '{printf "%s: %d env steps, return sampled %.0f, deterministic %.0f\n", run, $1, $4, $6}'
+      [ -f "$d/progress.csv" ] || continue
+      target=$($PY -c "import json; print(json.load(open('$d/run.json')).get('env_steps', 0))" 2>/dev/null || echo 0)
+      # the rate over the last two evaluations (wall_s counts training time only), and the time left at it
+      tail -n 2 "$d/progress.csv" | awk -F, -v run="$(basename "$d")" -v target="$target" \
+        '$1 ~ /^[0-9]+$/ {s0 = s1; w0 = w1; s1 = $1; w1 = $8; r = $4; det = $6}
+         END {rate = (s0 != "" && w1 > w0) ? (s1 - s0) / (w1 - w0) : 0
+              left = (rate > 0 && target > s1) ? sprintf(", %.0f env steps/s, %.1f h to %d", rate, (target - s1) / rate / 3600, target) : ""
+              printf "%s: %d env steps, return sampled %.0f, deterministic %.0f%s\n", run, s1, r, det, left}'
     done
     .venv/bin/znsac sweep status --results data/results 2>/dev/null || true ;;
   *)

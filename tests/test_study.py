@@ -87,3 +87,25 @@ def test_the_file_is_read_again_after_every_sweep(pipeline, monkeypatch, tmp_pat
     calls, _ = fake_study(pipeline, monkeypatch, made, left, train=train)
     pipeline.queue(q)
     assert calls == [("table1", ("hopper-medium",)), ("rho_sweep", ("hopper-random",))]
+
+
+def test_run_sh_status_gives_each_behaviour_runs_rate_and_time_left(tmp_path):
+    import json
+    import subprocess
+
+    run = tmp_path / "behaviour" / "walker2d-s0"
+    run.mkdir(parents=True)
+    (run / "run.json").write_text(json.dumps({"env_steps": 100_000}))
+    header = "env_step,updates,episodes,return_sampled,std_sampled,return_det,std_det,wall_s,snapshot\n"
+    (run / "progress.csv").write_text(header + "10000,1,9,300.0,1.0,310.0,1.0,1000.0,s/a.npz\n"
+                                      "20000,2,19,420.4,1.0,400.6,1.0,1100.0,s/b.npz\n")
+    done = tmp_path / "behaviour" / "hopper-s0"  # finished: no rate, no time left
+    done.mkdir()
+    (done / "run.json").write_text(json.dumps({"env_steps": 20_000}))
+    (done / "progress.csv").write_text(header + "20000,2,19,2000.0,1.0,2100.0,1.0,50.0,s/b.npz\n")
+    out = subprocess.run(["bash", str(REPO / "study" / "run.sh"), "status"], capture_output=True, text=True,
+                         env={"ZNSAC_RUNS": str(tmp_path), "PATH": "/usr/bin:/bin"}, check=True).stdout
+    lines = out.splitlines()
+    # 10,000 env steps in 100 s of training: 100 steps/s, 80,000 steps left = 800 s = 0.2 h
+    assert "walker2d-s0: 20000 env steps, return sampled 420, deterministic 401, 100 env steps/s, 0.2 h to 100000" in lines
+    assert "hopper-s0: 20000 env steps, return sampled 2000, deterministic 2100" in lines
