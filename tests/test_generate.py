@@ -339,6 +339,20 @@ class TestMakeDataset:
         with pytest.raises(ConfigError, match="workers: must be an integer >= 1, got 0"):
             gen.collect("hopper", "random", 100, workers=0)
 
+    def test_manifest_updates_from_two_processes_keep_every_entry(self, tmp_path):
+        # read-modify-write under the manifest's lock: without it, one process's write drops entries
+        # the other added between its read and its write
+        manifest = tmp_path / "manifest.json"
+        code = ("import sys, time; from pathlib import Path; from znsac.generate import update_manifest\n"
+                "m, tag = Path(sys.argv[1]), sys.argv[2]\n"
+                "(m.parent / f'ready-{tag}').touch()\n"
+                "while len(list(m.parent.glob('ready-*'))) < 2: time.sleep(0.01)\n"  # both imported: start together
+                "for i in range(150): update_manifest(m, datasets={f'{tag}-{i}': {'i': i}})")
+        procs = [subprocess.Popen([sys.executable, "-c", code, str(manifest), tag]) for tag in ("a", "b")]
+        assert [p.wait() for p in procs] == [0, 0]
+        names = set(json.loads(manifest.read_text())["datasets"])
+        assert names == {f"{t}-{i}" for t in ("a", "b") for i in range(150)}
+
     def test_manifest_and_verify(self, behaviour, datasets):
         manifest = json.loads(datasets["manifest"].read_text())
         for kind in KINDS:

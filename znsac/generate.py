@@ -60,7 +60,7 @@ import torch
 from znsac.errors import ConfigError, DataError, RunError
 from znsac.evaluate import LockstepEnvs, actor_act_fn, evaluate_policy
 from znsac.networks import TanhGaussianActor, make_generators, tanh_gaussian_log_prob
-from znsac.results import try_lock
+from znsac.results import hold_lock, try_lock
 
 #: Bumped whenever a change makes the same inputs give different arrays.
 GENERATOR_VERSION = "1"
@@ -1341,13 +1341,17 @@ def update_manifest(path: str | os.PathLike = DEFAULT_MANIFEST, datasets: Mappin
     Layout: ``{"datasets": {name: {file, samples, episodes, return_mean/std, normalized_d4rl_*,
     array_hash, file_sha256, made_from, seed, n_envs, ...}}, "tasks": {task: {env_id,
     random, expert_sampled, expert_det, expert_is, ...}}}``.
+
+    The read and the write happen under an ``flock`` on ``.<name>.lock`` beside the manifest, so that
+    two processes making datasets at once (two tasks' pipelines) do not lose each other's entries.
     """
     path = Path(path)
-    current = json.loads(path.read_text()) if path.is_file() else {}
-    current.setdefault("datasets", {}).update(datasets or {})
-    current.setdefault("tasks", {}).update(tasks or {})
-    current["generator_version"] = GENERATOR_VERSION
-    _write_json(path, current)
+    with hold_lock(path.with_name(f".{path.name}.lock")):
+        current = json.loads(path.read_text()) if path.is_file() else {}
+        current.setdefault("datasets", {}).update(datasets or {})
+        current.setdefault("tasks", {}).update(tasks or {})
+        current["generator_version"] = GENERATOR_VERSION
+        _write_json(path, current)
     return current
 
 

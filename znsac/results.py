@@ -103,6 +103,17 @@ def try_lock(path: str | os.PathLike, shared: bool = False, tries: int = 5):
     return None
 
 
+@contextlib.contextmanager
+def hold_lock(path: str | os.PathLike):
+    """Hold an exclusive ``flock`` on ``path`` (created) for the ``with`` block, waiting for it if another
+    process holds it: for a read-modify-write of a file that several processes update (the manifest)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        yield
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
