@@ -118,3 +118,5 @@ def test_verdict_text_says_why_nothing_was_decided():
     assert book.verdict_text(lonely) == "not decidable at this budget: no dataset to set against the 1 with runs of both"
     none = stats.compare(table({("A", "t1"): [1.0, 2.0, 3.0]}), "A", "B")
     assert book.verdict_text(none) == "not decidable at this budget: no dataset with runs of both"
+    rows = book.verdict_table([("c", c), ("lonely", lonely), ("none", none)]).set_index("claim")["won"]
+    assert rows.to_dict() == {"c": "1 of 2", "lonely": "–", "none": "–"}  # lonely: its 1 dataset was never compared

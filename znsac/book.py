@@ -591,7 +591,9 @@ def verdict_table(claims: Sequence[tuple[str, stats.Comparison]]) -> pd.DataFram
     rows = []
     for claim, c in claims:
         rows.append({"claim": claim, "A − B": f"{c.a} − {c.b}", "datasets": len(c.tasks),
-                     "effect": c.effect, "CI low": c.low, "CI high": c.high, "won": f"{c.wins} of {len(c.tasks)}",
+                     "effect": c.effect, "CI low": c.low, "CI high": c.high,
+                     # nothing compared (no dataset of both, or none to set a contrast against): no count of wins
+                     "won": f"{c.wins} of {len(c.tasks)}" if len(c.per_task) else "–",
                      "min seeds": c.min_seeds, "verdict": c.verdict})
     return pd.DataFrame(rows)
 
