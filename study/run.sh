@@ -11,7 +11,9 @@
 #   study/run.sh status                       where the behaviour runs and the sweeps stand
 #
 # `pipeline` and `queue` run in the background, one core each, and can be started again after a stop:
-# every step skips what is finished and resumes what is not.
+# every step skips what is finished and resumes what is not. Two pipelines of different tasks may run at
+# once (`pipeline walker2d` beside `pipeline ant`): a behaviour run is locked by the process training it,
+# and the manifest is updated under a lock.
 # Behaviour runs live outside the repository (RUNS, default /root/znsac_runs): their checkpoints hold
 # replay buffers of hundreds of MB. What is committed comes out of them through `select`.
 set -euo pipefail
