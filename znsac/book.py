@@ -20,8 +20,6 @@ Relative paths are relative to the repository root, whatever the notebook's work
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import hashlib
 import html
 import json
@@ -271,18 +269,8 @@ def ensure_runs(configs: Sequence[Config], out_root: str | os.PathLike,
 
     out_root = repo_path(out_root)
     out_root.mkdir(parents=True, exist_ok=True)
-    with _locked(out_root / ".lock"):  # two builds sharing a checkout never train one run twice at once
+    with results.hold_lock(out_root / ".lock"):  # two builds sharing a checkout never train one run twice at once
         return _ensure_runs(configs, out_root, look_in, quiet, same_run)
-
-
-@contextlib.contextmanager
-def _locked(path: Path):
-    with open(path, "w") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def _ensure_runs(configs, out_root: Path, look_in, quiet: bool, same_run) -> list[results.RunRecord]:
