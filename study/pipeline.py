@@ -4,8 +4,11 @@
     python study/pipeline.py queue [FILE]           the sweeps of study/queue.txt, one after the other
 
 ``data``: ``znsac.generate.train_behaviour`` (1M env steps, hopper 300k; checkpoints every 10k env steps
-under ``$ZNSAC_RUNS/behaviour/<task>-s0``, default /root/znsac_runs), ``select_policies`` (skipped when
-``data/behaviour/<task>/behaviour.json`` exists), then the task's datasets not yet in the manifest.
+under ``$ZNSAC_RUNS/behaviour/<task>-s0``, default /root/znsac_runs; first rebuilt from
+``data/runpacks/<task>-s0`` by ``unpack_run`` where that pack is ahead of the run) and ``select_policies``, both skipped
+when ``data/behaviour/<task>/behaviour.json`` exists (the policies are committed), then the task's datasets
+that the manifest lacks or that data/datasets does not hold (a fresh machine re-makes them from the
+committed policies).
 
 ``queue``: each line ``GRID DATASETS [ALGOS]`` is ``znsac sweep GRID --budget reduced --datasets DATASETS
 --algos ALGOS --workers 1 --results data/results``, run for those of its datasets that are made already
@@ -50,9 +53,15 @@ def data(tasks: list[str]) -> None:
     for task in tasks:
         out = RUNS / "behaviour" / f"{task}-s0"
         steps = STEPS.get(task, 1_000_000)
-        say(f"{task}: behaviour SAC to {steps} env steps ({out})")
-        say(f"{task}: {generate.train_behaviour(task, out, env_steps=steps, seed=0, checkpoint_every=10_000, progress=False)}")
-        if not (generate.DEFAULT_BEHAVIOUR_DIR / task / generate.BEHAVIOUR_FILE).is_file():
+        if (generate.DEFAULT_BEHAVIOUR_DIR / task / generate.BEHAVIOUR_FILE).is_file():
+            # committed policies: no training (on a fresh machine there is no run to resume)
+            say(f"{task}: behaviour policies committed ({generate.DEFAULT_BEHAVIOUR_DIR / task})")
+        else:
+            pack = REPO / "data" / "runpacks" / f"{task}-s0"
+            if (pack / generate.PACK_FILE).is_file():  # a run that an earlier session packed (run.sh pack)
+                say(f"{task}: {generate.unpack_run(pack, out)} (from {pack})")
+            say(f"{task}: behaviour SAC to {steps} env steps ({out})")
+            say(f"{task}: {generate.train_behaviour(task, out, env_steps=steps, seed=0, checkpoint_every=10_000, progress=False)}")
             say(f"{task}: selecting the expert and medium policies")
             generate.select_policies(task, out, progress=False)
         kinds = [name.split("-", 1)[1] for name in _not_made([f"{task}-{k}" for k in KINDS])]

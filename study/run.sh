@@ -8,6 +8,7 @@
 #   study/run.sh sweep GRID DATASETS [ALGOS]  a sweep at the reduced budget into data/results/
 #   study/run.sh pipeline TASK [TASK ...]     per task in turn: behaviour, select, datasets (study/pipeline.py)
 #   study/run.sh queue [FILE]                 the sweeps of study/queue.txt in its order, re-read after each sweep
+#   study/run.sh pack TASK                    the behaviour run's last checkpoint as a small pack in data/runpacks/
 #   study/run.sh status                       where the behaviour runs and the sweeps stand
 #
 # `pipeline` and `queue` run in the background, one core each, and can be started again after a stop:
@@ -15,7 +16,10 @@
 # once (`pipeline walker2d` beside `pipeline ant`): a behaviour run is locked by the process training it,
 # and the manifest is updated under a lock.
 # Behaviour runs live outside the repository (RUNS, default /root/znsac_runs): their checkpoints hold
-# replay buffers of hundreds of MB. What is committed comes out of them through `select`.
+# replay buffers of hundreds of MB. What is committed comes out of them through `select`, and, for a run
+# that a session cannot finish, through `pack` (znsac.generate.pack_run: the buffer as its actions, some tens
+# of MB): commit data/runpacks/TASK-s0 before the session ends, and `pipeline TASK` on a fresh machine
+# rebuilds the checkpoint from it (unpack_run, checked bit for bit) and trains on.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${ZNSAC_RUNS:-/root/znsac_runs}
@@ -54,6 +58,10 @@ case "${1:-}" in
   queue)
     nohup $PY study/pipeline.py queue ${2:+"$2"} >> "$RUNS/logs/queue.log" 2>&1 &
     echo "queue: pid $!, log $RUNS/logs/queue.log" ;;
+  pack)
+    task=$2
+    $PY -c "from znsac.generate import pack_run; m = pack_run('$RUNS/behaviour/$task-s0', 'data/runpacks/$task-s0'); print(f\"packed {m['env_step']} env steps, {len(m['files'])} files\")"
+    du -sh "data/runpacks/$task-s0" ;;
   status)
     for d in "$RUNS"/behaviour/*/; do
       [ -f "$d/progress.csv" ] || continue
@@ -67,5 +75,5 @@ case "${1:-}" in
     done
     .venv/bin/znsac sweep status --results data/results 2>/dev/null || true ;;
   *)
-    sed -n '2,13p' "$0"; exit 2 ;;
+    sed -n '2,14p' "$0"; exit 2 ;;
 esac

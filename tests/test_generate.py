@@ -97,6 +97,21 @@ def _same(a, b):
     return a == b or (a != a and b != b)  # NaN == NaN here
 
 
+def _assert_same_run(da, db):
+    """Two behaviour runs' checkpoints and progress.csv are identical (wall_s aside)."""
+    a, b = _checkpoint(da), _checkpoint(db)
+    for key in ("env_step", "updates", "episode", "episode_start", "episodes", "rng"):
+        assert a[key] == b[key], key
+    for name in ("obs", "action", "reward", "next_obs", "terminal"):
+        assert torch.equal(a["buffer"][name], b["buffer"][name]), name
+    fa, fb = dict(_flat(a["agent"])), dict(_flat(b["agent"]))
+    assert fa.keys() == fb.keys()
+    different = [k for k in fa if not _same(fa[k], fb[k])]
+    assert not different
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
+    assert strip(gen._read_progress(da / gen.PROGRESS_FILE)) == strip(gen._read_progress(db / gen.PROGRESS_FILE))
+
+
 # ------------------------------------------------------------------------------- online SAC
 
 
@@ -115,19 +130,7 @@ class TestTrainBehaviour:
 
     def test_killed_run_resumes_bit_identically(self, runs):
         assert runs["resumed"]["resumed_from"] == 600
-        a, b = _checkpoint(runs["root"] / "straight"), _checkpoint(runs["root"] / "killed")
-        for key in ("env_step", "updates", "episode", "episode_start", "episodes", "rng"):
-            assert a[key] == b[key], key
-        for name in ("obs", "action", "reward", "next_obs", "terminal"):
-            assert torch.equal(a["buffer"][name], b["buffer"][name]), name
-        fa, fb = dict(_flat(a["agent"])), dict(_flat(b["agent"]))
-        assert fa.keys() == fb.keys()
-        different = [k for k in fa if not _same(fa[k], fb[k])]
-        assert not different
-        ra = gen._read_progress(runs["root"] / "straight" / gen.PROGRESS_FILE)
-        rb = gen._read_progress(runs["root"] / "killed" / gen.PROGRESS_FILE)
-        strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
-        assert strip(ra) == strip(rb)
+        _assert_same_run(runs["root"] / "straight", runs["root"] / "killed")
 
     def test_finished_run_extends(self, runs, tmp_path):
         d = tmp_path / "ext"
@@ -165,6 +168,92 @@ class TestTrainBehaviour:
         assert files() == before  # nothing of the run was touched
         out = gen.train_behaviour("hopper", d, env_steps=1000, seed=0, **RUN)  # the holder died: free again
         assert out["resumed_from"] == 1000
+
+
+@pytest.fixture(scope="module")
+def packed(tmp_path_factory):
+    """A run to step 600 (its checkpoint), packed with actions files of 250 steps."""
+    root = tmp_path_factory.mktemp("pack")
+    gen.train_behaviour("hopper", root / "src", env_steps=600, seed=0, **RUN)
+    real = gen.PACK_CHUNK
+    gen.PACK_CHUNK = 250
+    try:
+        meta = gen.pack_run(root / "src", root / "pack")
+    finally:
+        gen.PACK_CHUNK = real
+    return {"root": root, "meta": meta}
+
+
+class TestPackRun:
+    """pack_run / unpack_run: a run carried to another machine as its actions, resumed there."""
+
+    def test_unpacked_run_resumes_bit_identically(self, runs, packed, tmp_path):
+        root = packed["root"]
+        state = torch.load(root / "pack" / gen.PACK_STATE_FILE, weights_only=False)
+        assert state["episode_start"] < 600  # the episode in progress is re-simulated too
+        assert set(state["buffer"]) == {"capacity", "total"}  # no observations in the pack
+        out = gen.unpack_run(root / "pack", tmp_path / "run")
+        assert out == {"env_step": 600, "unpacked": True, "run_dir": str(tmp_path / "run")}
+        _assert_same_run(root / "src", tmp_path / "run")
+        resumed = gen.train_behaviour("hopper", tmp_path / "run", env_steps=1000, seed=0, **RUN)
+        assert resumed["resumed_from"] == 600
+        _assert_same_run(runs["root"] / "straight", tmp_path / "run")
+        assert gen.unpack_run(root / "pack", tmp_path / "run")["unpacked"] is False  # ahead: untouched
+
+    def test_files_chunks_and_repack(self, runs, packed, tmp_path, monkeypatch):
+        pack, meta = packed["root"] / "pack", packed["meta"]
+        assert sorted(p.name for p in (pack / "actions").iterdir()) == [
+            "actions_0000000.npz", "actions_0000250.npz", "actions_0000500.npz"]
+        assert set(meta["files"]) == {p.relative_to(pack).as_posix() for p in gen._pack_files(pack)}
+        assert meta["snapshots"]["kept"] == ["snapshots/step_0000250.npz", "snapshots/step_0000500.npz"]
+        # brought up to date from the finished run: the full chunks keep their bytes
+        repack = tmp_path / "pack"
+        shutil.copytree(pack, repack)
+        before = {p.name: p.read_bytes() for p in (repack / "actions").iterdir()}
+        monkeypatch.setattr(gen, "PACK_CHUNK", 250)
+        later = gen.pack_run(runs["root"] / "straight", repack)
+        assert later["env_step"] == 1000
+        after = {p.name: p.read_bytes() for p in (repack / "actions").iterdir()}
+        assert sorted(after) == ["actions_0000000.npz", "actions_0000250.npz", "actions_0000500.npz",
+                                 "actions_0000750.npz"]
+        assert after["actions_0000000.npz"] == before["actions_0000000.npz"]
+        assert after["actions_0000250.npz"] == before["actions_0000250.npz"]
+        assert after["actions_0000500.npz"] != before["actions_0000500.npz"]  # was 500..599, now 500..749
+        # an older checkpoint never overwrites a later pack
+        with pytest.raises(RunError, match="later than"):
+            gen.pack_run(packed["root"] / "src", repack)
+        assert gen.pack_run(runs["root"] / "straight", repack)["files"] == later["files"]  # same state: same files
+
+    def test_keeps_the_band_and_the_best_snapshots(self, runs, tmp_path):
+        rows = gen._read_progress(runs["root"] / "straight" / gen.PROGRESS_FILE)
+        best = max(rows, key=lambda r: (float(r["return_sampled"]), -int(r["env_step"])))
+        meta = gen.pack_run(runs["root"] / "straight", tmp_path / "p", keep_band=(1e9, 1e9), keep_best=1)
+        assert meta["snapshots"]["kept"] == [best["snapshot"]]
+        assert [p.name for p in (tmp_path / "p" / "snapshots").iterdir()] == [best["snapshot"].split("/")[1]]
+        gen.unpack_run(tmp_path / "p", tmp_path / "run")
+        # selection needs only the snapshots it re-evaluates; a missing one is named
+        with pytest.raises(DataError, match="snapshot .*not found"):
+            gen.select_policies("hopper", tmp_path / "run", tmp_path / "b", candidates=2, episodes=1,
+                                reference_episodes=1, progress=False)
+
+    def test_bad_packs_and_run_dirs(self, runs, packed, tmp_path):
+        bad = tmp_path / "bad"
+        shutil.copytree(packed["root"] / "pack", bad)
+        victim = bad / "actions" / "actions_0000250.npz"
+        victim.write_bytes(victim.read_bytes()[:-1] + b"x")
+        with pytest.raises(DataError, match="actions_0000250.npz differs from the sha256"):
+            gen.unpack_run(bad, tmp_path / "r1")
+        victim.unlink()
+        with pytest.raises(DataError, match="actions_0000250.npz not found"):
+            gen.unpack_run(bad, tmp_path / "r1")
+        with pytest.raises(DataError, match="pack.json not found"):
+            gen.unpack_run(tmp_path / "nothing", tmp_path / "r1")
+        other = tmp_path / "other"
+        gen.train_behaviour("hopper", other, env_steps=260, seed=1, **RUN)
+        with pytest.raises(ConfigError, match="different run"):
+            gen.unpack_run(packed["root"] / "pack", other)
+        with pytest.raises(RunError, match="another run"):
+            gen.pack_run(other, packed["root"] / "pack")
 
 
 # ------------------------------------------------------------------------------- selection

@@ -109,3 +109,27 @@ def test_run_sh_status_gives_each_behaviour_runs_rate_and_time_left(tmp_path):
     # 10,000 env steps in 100 s of training: 100 steps/s, 80,000 steps left = 800 s = 0.2 h
     assert "walker2d-s0: 20000 env steps, return sampled 420, deterministic 401, 100 env steps/s, 0.2 h to 100000" in lines
     assert "hopper-s0: 20000 env steps, return sampled 2000, deterministic 2100" in lines
+
+
+def test_data_trains_only_tasks_without_committed_policies_and_unpacks_a_pack_first(pipeline, monkeypatch, tmp_path):
+    from znsac import generate
+
+    bdir = tmp_path / "behaviour"
+    (bdir / "hopper").mkdir(parents=True)
+    (bdir / "hopper" / generate.BEHAVIOUR_FILE).write_text("{}")  # hopper's policies are committed
+    pack = tmp_path / "repo" / "data" / "runpacks" / "ant-s0"
+    pack.mkdir(parents=True)
+    (pack / generate.PACK_FILE).write_text("{}")  # ant was packed by an earlier session; walker2d was not
+    calls = []
+    monkeypatch.setattr(pipeline, "REPO", tmp_path / "repo")
+    monkeypatch.setattr(pipeline, "RUNS", tmp_path / "runs")
+    monkeypatch.setattr(generate, "DEFAULT_BEHAVIOUR_DIR", bdir)
+    monkeypatch.setattr(generate, "unpack_run", lambda p, out: calls.append(("unpack", Path(p).name, Path(out).name)))
+    monkeypatch.setattr(generate, "train_behaviour", lambda task, out, **kw: calls.append(("train", task)))
+    monkeypatch.setattr(generate, "select_policies", lambda task, out, **kw: calls.append(("select", task)))
+    monkeypatch.setattr(generate, "make_all", lambda tasks, kinds, **kw: calls.append(("make", tasks[0], tuple(kinds))))
+    monkeypatch.setattr(pipeline, "_not_made", lambda names: names[:1])  # each task lacks its random dataset
+    pipeline.data(["hopper", "ant", "walker2d"])
+    assert calls == [("make", "hopper", ("random",)),
+                     ("unpack", "ant-s0", "ant-s0"), ("train", "ant"), ("select", "ant"), ("make", "ant", ("random",)),
+                     ("train", "walker2d"), ("select", "walker2d"), ("make", "walker2d", ("random",))]

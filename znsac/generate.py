@@ -560,6 +560,202 @@ def load_run(run_dir: str | os.PathLike) -> dict[str, Any]:
     return {"run": run, "progress": rows, "checkpoint": ckpt}
 
 
+# =============================================================================== carrying a run
+
+
+PACK_FILE, PACK_STATE_FILE = "pack.json", "state.pt"
+PACK_CHUNK = 100_000  # env steps of actions per file: a full file never changes again
+_BUFFER_KEYS = ("obs", "action", "reward", "next_obs", "terminal")
+
+
+def _pack_files(pack: Path) -> list[Path]:
+    return sorted(p for p in pack.rglob("*") if p.is_file() and p.name != PACK_FILE)
+
+
+def pack_run(run_dir: str | os.PathLike, pack_dir: str | os.PathLike,
+             keep_band: tuple[float, float] = (15.0, 50.0), keep_best: int = 5) -> dict[str, Any]:
+    """Write a behaviour run's last checkpoint small enough to commit, so that it resumes elsewhere.
+
+    A checkpoint holds the replay buffer (hundreds of MB at 1M env steps); the buffer is a function
+    of its actions and the training episodes' reset seeds (MuJoCo is deterministic), as for
+    medium-replay. The pack holds:
+
+    * ``state.pt``: the checkpoint without the buffer's arrays (networks, optimisers, temperature,
+      generators, counters, the episodes' seeds and lengths);
+    * ``actions/actions_XXXXXXX.npz``: the buffer's actions, ``PACK_CHUNK`` env steps per file, so
+      that a pack made again later rewrites only the last file (git keeps one copy of the rest);
+    * ``run.json``, ``progress.csv`` (rows up to the checkpoint);
+    * the snapshots that ``select_policies`` can still choose: those whose ``progress.csv`` sampled
+      return lies in ``keep_band`` (D4RL-normalized points: the medium policy's range), and the
+      ``keep_best`` best (an expert candidate later is either one of these or a later snapshot);
+    * ``pack.json``: the env step, the sha256 of every file and of the buffer's arrays (which
+      ``unpack_run`` checks its re-simulation against).
+
+    Args:
+      run_dir: a ``train_behaviour`` directory (it may be training now: the checkpoint is read).
+      pack_dir: where the pack is written (created); a pack of the same run at an earlier step is
+        brought up to date.
+      keep_band: (low, high) D4RL-normalized sampled returns of the snapshots kept.
+      keep_best: how many of the best snapshots are kept besides.
+
+    Returns:
+      The ``pack.json`` contents.
+
+    Raises:
+      DataError: missing run files, a buffer that no longer holds step 0 (``buffer_size < env_steps``).
+      RunError: ``pack_dir`` holds another run, or this run at a later step (nothing is overwritten).
+    """
+    from znsac.scores import d4rl_normalized_score
+
+    run_dir, pack = Path(run_dir), Path(pack_dir)
+    for name in (RUN_FILE, PROGRESS_FILE, CHECKPOINT_FILE):
+        if not (run_dir / name).is_file():
+            raise DataError(f"behaviour run: {run_dir / name} not found (train_behaviour writes it)")
+    run = json.loads((run_dir / RUN_FILE).read_text())
+    ckpt = torch.load(run_dir / CHECKPOINT_FILE, weights_only=False)  # the agent too
+    step = int(ckpt["env_step"])
+    buf = ckpt.pop("buffer")
+    if int(buf["total"]) != buf["action"].shape[0]:
+        raise DataError(f"{run_dir / CHECKPOINT_FILE}: the buffer no longer holds step 0 "
+                        f"(buffer_size {buf['capacity']} < env_step {buf['total']}); it cannot be packed")
+    old_path = pack / PACK_FILE
+    if old_path.is_file():
+        old = json.loads(old_path.read_text())
+        if old["run"] != {k: v for k, v in run.items() if k not in ("env_steps", "versions")}:
+            raise RunError(f"pack_dir: {pack} holds a pack of another run; use another pack_dir")
+        if int(old["env_step"]) > step:
+            raise RunError(f"pack_dir: {pack} holds this run at env step {old['env_step']}, later than "
+                           f"{run_dir}'s checkpoint ({step}); nothing was written")
+    rows = [r for r in _read_progress(run_dir / PROGRESS_FILE) if int(r["env_step"]) <= step]
+    for r in rows:
+        if not (run_dir / r["snapshot"]).is_file():
+            r["_gone"] = True  # dropped by an earlier pack
+    score = lambda r: float(d4rl_normalized_score(run["task"], float(r["return_sampled"])))  # noqa: E731
+    present = [r for r in rows if "_gone" not in r]
+    best = sorted(present, key=lambda r: (-float(r["return_sampled"]), int(r["env_step"])))[:keep_best]
+    keep = {r["snapshot"] for r in present if keep_band[0] <= score(r) <= keep_band[1]} | {r["snapshot"] for r in best}
+
+    (pack / "actions").mkdir(parents=True, exist_ok=True)
+    (pack / "snapshots").mkdir(parents=True, exist_ok=True)
+    actions = buf["action"].numpy()
+    wanted = set()
+    for start in range(0, step, PACK_CHUNK):
+        path = pack / "actions" / f"actions_{start:07d}.npz"
+        wanted.add(path)
+        part = actions[start:start + PACK_CHUNK]
+        if path.is_file():
+            with np.load(path, allow_pickle=False) as z:
+                if np.array_equal(z["actions"], part):
+                    continue
+        _write_npz(path, {"actions": part})
+    for name in sorted(keep):
+        dest = pack / name
+        wanted.add(dest)
+        if not dest.is_file() or dest.read_bytes() != (run_dir / name).read_bytes():
+            _atomic_write_bytes(dest, (run_dir / name).read_bytes())
+    state = {k: v for k, v in ckpt.items()}
+    state["buffer"] = {"capacity": int(buf["capacity"]), "total": int(buf["total"])}
+    blob = io.BytesIO()  # saved to a path, torch names the archive after the (random) temporary file
+    torch.save(state, blob)
+    _atomic_write_bytes(pack / PACK_STATE_FILE, blob.getvalue())
+    _atomic_write_bytes(pack / RUN_FILE, (run_dir / RUN_FILE).read_bytes())
+    _write_progress(pack / PROGRESS_FILE, [{k: v for k, v in r.items() if k != "_gone"} for r in rows])
+    wanted |= {pack / PACK_STATE_FILE, pack / RUN_FILE, pack / PROGRESS_FILE}
+    for p in _pack_files(pack):
+        if p not in wanted:
+            p.unlink()  # a partial actions file of an earlier pack is rewritten above; old snapshots go
+    meta = {
+        "run": {k: v for k, v in run.items() if k not in ("env_steps", "versions")},
+        "env_step": step, "updates": int(ckpt["updates"]), "episodes": len(ckpt["episodes"]),
+        "wall_s": float(ckpt["wall_s"]), "chunk": PACK_CHUNK,
+        "buffer_sha256": {k: _sha256_array(buf[k].numpy()) for k in _BUFFER_KEYS},
+        "snapshots": {"kept": sorted(keep), "rule": f"progress.csv sampled return in {list(keep_band)} "
+                      f"(D4RL-normalized) or among the {keep_best} best", "evaluations": len(rows)},
+        "files": {p.relative_to(pack).as_posix(): sha256_file(p) for p in _pack_files(pack)},
+        "versions": versions(),
+    }
+    _write_json(old_path, meta)
+    return meta
+
+
+def unpack_run(pack_dir: str | os.PathLike, run_dir: str | os.PathLike, progress: bool = False) -> dict[str, Any]:
+    """Rebuild a behaviour run's checkpoint from a ``pack_run`` pack; ``train_behaviour`` then resumes it.
+
+    The buffer is re-simulated from the pack's actions and the episodes' reset seeds (the episode in
+    progress included) and checked bit for bit against the pack's hashes of the buffer's arrays.
+    Then ``checkpoint.ckpt``, ``run.json``, ``progress.csv`` and the kept snapshots are written into
+    ``run_dir``. Snapshots the pack dropped stay missing: ``select_policies`` never needs them.
+
+    Returns:
+      ``{"env_step", "unpacked": bool, "run_dir"}``; ``unpacked`` is False (and nothing is written)
+      when ``run_dir`` holds this run at the pack's env step or later.
+
+    Raises:
+      DataError: a pack file is missing or its sha256 differs from ``pack.json``, or the
+        re-simulation does not reproduce the buffer (a different MuJoCo build).
+      ConfigError: ``run_dir`` holds another run.
+      RunError: another process is training into ``run_dir`` now.
+    """
+    pack, out = Path(pack_dir), Path(run_dir)
+    meta_path = pack / PACK_FILE
+    if not meta_path.is_file():
+        raise DataError(f"pack: {meta_path} not found (pack_run writes it)")
+    meta = json.loads(meta_path.read_text())
+    for rel, digest in meta["files"].items():
+        if not (pack / rel).is_file():
+            raise DataError(f"pack: {pack / rel} not found (listed in {meta_path})")
+        if sha256_file(pack / rel) != digest:
+            raise DataError(f"pack: {pack / rel} differs from the sha256 in {meta_path}")
+    step = int(meta["env_step"])
+    run_path = out / RUN_FILE
+    if run_path.is_file():
+        old = {k: v for k, v in json.loads(run_path.read_text()).items() if k not in ("env_steps", "versions")}
+        if old != meta["run"]:
+            raise ConfigError(f"run_dir: {out} holds a different run than the pack {pack}; use another run_dir")
+    (out / "snapshots").mkdir(parents=True, exist_ok=True)
+    lock = try_lock(out / BEHAVIOUR_LOCK_FILE, tries=1)
+    if lock is None:
+        raise RunError(f"run_dir: another process is training {out} (it holds {out / BEHAVIOUR_LOCK_FILE})")
+    try:
+        if (out / CHECKPOINT_FILE).is_file():
+            have = int(torch.load(out / CHECKPOINT_FILE, weights_only=False)["env_step"])
+            if have >= step:
+                return {"env_step": have, "unpacked": False, "run_dir": str(out)}
+        state = torch.load(pack / PACK_STATE_FILE, weights_only=False)
+        run = meta["run"]
+        info = _task_info(run["task"])
+        starts = range(0, step, int(meta["chunk"]))
+        actions = np.concatenate([np.load(pack / "actions" / f"actions_{s:07d}.npz")["actions"] for s in starts]) \
+            if step else np.zeros((0, info.act_dim), np.float32)
+        eps = [tuple(e) for e in state["episodes"]]
+        seeds = [e[0] for e in eps]
+        lengths = [e[2] for e in eps]
+        open_episode = step > int(state["episode_start"])
+        if open_episode:
+            seeds.append(train_episode_seed(run["seed"], state["episode"]))
+            lengths.append(step - int(state["episode_start"]))
+        replayed = replay_episodes(info.env, np.array(seeds, np.int64), np.array(lengths, np.int64), actions,
+                                   run.get("env_kwargs") or {}, progress, f"{info.env} buffer from {pack}",
+                                   open_last=open_episode)
+        arrays = {"obs": replayed["observations"], "action": replayed["actions"],
+                  "reward": replayed["rewards"], "next_obs": replayed["next_observations"],
+                  "terminal": replayed["terminals"].astype(np.float32)}
+        differ = [k for k in _BUFFER_KEYS if _sha256_array(arrays[k]) != meta["buffer_sha256"][k]]
+        if differ:
+            raise DataError(f"pack: re-simulating {pack}'s actions did not reproduce the buffer's "
+                            f"{', '.join(differ)} (different MuJoCo build?)")
+        state["buffer"] = {**state["buffer"], **{k: torch.from_numpy(v) for k, v in arrays.items()}}
+        for rel in meta["files"]:
+            if rel.startswith("snapshots/"):
+                _atomic_write_bytes(out / rel, (pack / rel).read_bytes())
+        _atomic_write_bytes(run_path, (pack / RUN_FILE).read_bytes())
+        _atomic_write_bytes(out / PROGRESS_FILE, (pack / PROGRESS_FILE).read_bytes())
+        _atomic_write(out / CHECKPOINT_FILE, lambda tmp: torch.save(state, tmp))
+        return {"env_step": step, "unpacked": True, "run_dir": str(out)}
+    finally:
+        lock.close()
+
+
 # =============================================================================== selection
 
 
@@ -580,13 +776,15 @@ def random_returns(task: str, episodes: int = 100, seed: int = REFERENCE_SEED,
 
 def replay_episodes(task: str, seeds: np.ndarray, lengths: np.ndarray, actions: np.ndarray,
                     env_kwargs: dict[str, Any] | None = None, progress: bool = False,
-                    label: str = "replay") -> dict[str, np.ndarray]:
+                    label: str = "replay", open_last: bool = False) -> dict[str, np.ndarray]:
     """Re-simulate episodes from their reset seeds and actions.
 
     Args:
       task: the task key.
       seeds, lengths: ``(E,)`` reset seed and length of each episode.
       actions: ``(sum(lengths), act_dim)`` float32, the episodes' actions back to back.
+      open_last: the last episode is still in progress (a training run's checkpoint): it may not
+        end at its last recorded step.
 
     Returns:
       The dataset arrays (``observations``, ``actions``, ``rewards``, ``terminals``, ``timeouts``,
@@ -619,8 +817,8 @@ def replay_episodes(task: str, seeds: np.ndarray, lengths: np.ndarray, actions: 
                 out["qpos"][row], out["qvel"][row] = envs.raw[0].data.qpos, envs.raw[0].data.qvel
                 obs, reward, terminated, truncated = envs.step(0, out["actions"][row])
                 out["rewards"][row], out["next_observations"][row] = reward, obs
-                last = t == int(length) - 1
-                if (terminated or truncated) != last:
+                ends = t == int(length) - 1 and not (open_last and e == len(seeds) - 1)
+                if (terminated or truncated) != ends:
                     raise DataError(f"{label}: episode {e} (seed {s}) ended after {t + 1} steps when "
                                     f"replayed, recorded {length} (different MuJoCo build?)")
                 out["terminals"][row], out["timeouts"][row] = terminated, truncated
@@ -695,14 +893,13 @@ def select_policies(
     if run["task"] != info.env:
         raise DataError(f"{run_dir}: a run of {run['task']}, not {info.env}")
     env_kwargs = run.get("env_kwargs") or {}
-    for r in rows:
-        if not (run_dir / r["snapshot"]).is_file():
-            raise DataError(f"behaviour run: snapshot {run_dir / r['snapshot']} not found")
     say = print if progress else (lambda *a, **k: None)
 
     def reevaluate(chosen: Iterable[dict[str, str]]) -> list[dict[str, Any]]:
         out = []
         for r in chosen:
+            if not (run_dir / r["snapshot"]).is_file():  # a run carried by pack_run keeps only some
+                raise DataError(f"behaviour run: snapshot {run_dir / r['snapshot']} not found")
             ret = _evaluate_file(run_dir / r["snapshot"], info.gym_id, episodes, SELECT_SEED, env_kwargs)
             out.append({"env_step": int(r["env_step"]), "snapshot": r["snapshot"],
                         "return_progress": float(r["return_sampled"]), **_stats(ret, SELECT_SEED)})
@@ -1439,7 +1636,8 @@ def verify(name: str, manifest: str | os.PathLike = DEFAULT_MANIFEST,
 
 __all__ = [
     "GENERATOR_VERSION", "ReplayBuffer", "collect", "dataset_episode_seeds", "generate_arrays",
-    "load_behaviour", "load_policy", "load_run", "make_all", "make_dataset", "manifest_datasets", "random_returns",
+    "load_behaviour", "load_policy", "load_run", "make_all", "make_dataset", "manifest_datasets", "pack_run",
+    "random_returns",
     "replay_episodes", "save_policy", "select_policies", "sha256_file", "task_references",
-    "train_behaviour", "train_episode_seed", "update_manifest", "verify", "versions",
+    "train_behaviour", "train_episode_seed", "unpack_run", "update_manifest", "verify", "versions",
 ]
