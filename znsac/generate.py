@@ -16,6 +16,10 @@ the same on Gymnasium's v5 tasks with the project's own SAC (``Config(algo="sac"
    medium-expert (medium then expert, concatenated) -- written with ``znsac.data.write_d4rl``.
 4. ``update_manifest``, ``make_all``, ``verify``: the manifest ``data/manifest.json`` of what was
    made, from what, with which array hashes, and its regeneration check.
+5. ``pack_run``, ``unpack_run``: a behaviour run that one machine cannot finish (Ant's 1M steps take
+   longer than a session here) is carried to the next as its checkpoint without the buffer's
+   observations (tens of MB instead of hundreds, committed under ``data/runpacks/``); the buffer is
+   re-simulated from its actions and checked bit for bit, and the resumed run is the same run.
 
 Choices where D4RL is silent or differs (each also in the docstrings below):
 
