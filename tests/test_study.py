@@ -133,3 +133,17 @@ def test_data_trains_only_tasks_without_committed_policies_and_unpacks_a_pack_fi
     assert calls == [("make", "hopper", ("random",)),
                      ("unpack", "ant-s0", "ant-s0"), ("train", "ant"), ("select", "ant"), ("make", "ant", ("random",)),
                      ("train", "walker2d"), ("select", "walker2d"), ("make", "walker2d", ("random",))]
+
+
+def test_the_committed_queue_names_only_real_grids_datasets_and_algorithms(pipeline):
+    """A typo in study/queue.txt would only show when the queue reaches that line, hours in."""
+    from znsac import sweep
+
+    lines = pipeline._read_queue(REPO / "study" / "queue.txt")
+    assert lines
+    for grid, patterns, algos in lines:
+        assert grid in sweep.GRIDS, grid
+        g = sweep.GRIDS[grid]
+        for p in patterns.split(","):
+            assert any(pipeline.fnmatch.fnmatch(n, p) for n in g.datasets), (grid, p)
+        assert set(algos) <= set(g.algos), (grid, algos)
