@@ -235,6 +235,14 @@ class TestPackRun:
         with pytest.raises(DataError, match="snapshot .*not found"):
             gen.select_policies("hopper", tmp_path / "run", tmp_path / "b", candidates=2, episodes=1,
                                 reference_episodes=1, progress=False)
+        # the carried run trains on and is packed again: the snapshots it lacks are not asked for
+        gen.train_behaviour("hopper", tmp_path / "run", env_steps=1250, seed=0, **RUN)
+        again = gen.pack_run(tmp_path / "run", tmp_path / "p", keep_band=(1e9, 1e9), keep_best=2)
+        present = {r["snapshot"] for r in gen._read_progress(tmp_path / "run" / gen.PROGRESS_FILE)
+                   if (tmp_path / "run" / r["snapshot"]).is_file()}
+        assert set(again["snapshots"]["kept"]) <= present
+        assert "snapshots/step_0001250.npz" in present and len(again["snapshots"]["kept"]) == 2
+        assert again["env_step"] == 1250 and again["snapshots"]["evaluations"] == 5
 
     def test_bad_packs_and_run_dirs(self, runs, packed, tmp_path):
         bad = tmp_path / "bad"
