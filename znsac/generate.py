@@ -545,6 +545,12 @@ def train_behaviour(
         lock.close()
 
 
+def _require_run_files(run_dir: Path) -> None:
+    for name in (RUN_FILE, PROGRESS_FILE, CHECKPOINT_FILE):
+        if not (run_dir / name).is_file():
+            raise DataError(f"behaviour run: {run_dir / name} not found (train_behaviour writes it)")
+
+
 def load_run(run_dir: str | os.PathLike) -> dict[str, Any]:
     """A behaviour run's ``run.json``, ``progress.csv`` rows and checkpoint (not the agent).
 
@@ -552,9 +558,7 @@ def load_run(run_dir: str | os.PathLike) -> dict[str, Any]:
       DataError: a file is missing.
     """
     run_dir = Path(run_dir)
-    for name in (RUN_FILE, PROGRESS_FILE, CHECKPOINT_FILE):
-        if not (run_dir / name).is_file():
-            raise DataError(f"behaviour run: {run_dir / name} not found (train_behaviour writes it)")
+    _require_run_files(run_dir)
     run = json.loads((run_dir / RUN_FILE).read_text())
     rows = _read_progress(run_dir / PROGRESS_FILE)
     ckpt = torch.load(run_dir / CHECKPOINT_FILE, weights_only=False)
@@ -570,6 +574,11 @@ def load_run(run_dir: str | os.PathLike) -> dict[str, Any]:
 PACK_FILE, PACK_STATE_FILE = "pack.json", "state.pt"
 PACK_CHUNK = 100_000  # env steps of actions per file: a full file never changes again
 _BUFFER_KEYS = ("obs", "action", "reward", "next_obs", "terminal")
+
+
+def _run_identity(run: Mapping[str, Any]) -> dict[str, Any]:
+    """A run.json without what may change while it is the same run (its target env steps, package versions)."""
+    return {k: v for k, v in run.items() if k not in ("env_steps", "versions")}
 
 
 def _pack_files(pack: Path) -> list[Path]:
@@ -612,9 +621,7 @@ def pack_run(run_dir: str | os.PathLike, pack_dir: str | os.PathLike,
     from znsac.scores import d4rl_normalized_score
 
     run_dir, pack = Path(run_dir), Path(pack_dir)
-    for name in (RUN_FILE, PROGRESS_FILE, CHECKPOINT_FILE):
-        if not (run_dir / name).is_file():
-            raise DataError(f"behaviour run: {run_dir / name} not found (train_behaviour writes it)")
+    _require_run_files(run_dir)
     run = json.loads((run_dir / RUN_FILE).read_text())
     ckpt = torch.load(run_dir / CHECKPOINT_FILE, weights_only=False)  # the agent too
     step = int(ckpt["env_step"])
@@ -625,17 +632,14 @@ def pack_run(run_dir: str | os.PathLike, pack_dir: str | os.PathLike,
     old_path = pack / PACK_FILE
     if old_path.is_file():
         old = json.loads(old_path.read_text())
-        if old["run"] != {k: v for k, v in run.items() if k not in ("env_steps", "versions")}:
+        if old["run"] != _run_identity(run):
             raise RunError(f"pack_dir: {pack} holds a pack of another run; use another pack_dir")
         if int(old["env_step"]) > step:
             raise RunError(f"pack_dir: {pack} holds this run at env step {old['env_step']}, later than "
                            f"{run_dir}'s checkpoint ({step}); nothing was written")
     rows = [r for r in _read_progress(run_dir / PROGRESS_FILE) if int(r["env_step"]) <= step]
-    for r in rows:
-        if not (run_dir / r["snapshot"]).is_file():
-            r["_gone"] = True  # dropped by an earlier pack
     score = lambda r: float(d4rl_normalized_score(run["task"], float(r["return_sampled"])))  # noqa: E731
-    present = [r for r in rows if "_gone" not in r]
+    present = [r for r in rows if (run_dir / r["snapshot"]).is_file()]  # an earlier pack may have dropped some
     best = sorted(present, key=lambda r: (-float(r["return_sampled"]), int(r["env_step"])))[:keep_best]
     keep = {r["snapshot"] for r in present if keep_band[0] <= score(r) <= keep_band[1]} | {r["snapshot"] for r in best}
 
@@ -663,13 +667,13 @@ def pack_run(run_dir: str | os.PathLike, pack_dir: str | os.PathLike,
     torch.save(state, blob)
     _atomic_write_bytes(pack / PACK_STATE_FILE, blob.getvalue())
     _atomic_write_bytes(pack / RUN_FILE, (run_dir / RUN_FILE).read_bytes())
-    _write_progress(pack / PROGRESS_FILE, [{k: v for k, v in r.items() if k != "_gone"} for r in rows])
+    _write_progress(pack / PROGRESS_FILE, rows)
     wanted |= {pack / PACK_STATE_FILE, pack / RUN_FILE, pack / PROGRESS_FILE}
     for p in _pack_files(pack):
         if p not in wanted:
             p.unlink()  # a partial actions file of an earlier pack is rewritten above; old snapshots go
     meta = {
-        "run": {k: v for k, v in run.items() if k not in ("env_steps", "versions")},
+        "run": _run_identity(run),
         "env_step": step, "updates": int(ckpt["updates"]), "episodes": len(ckpt["episodes"]),
         "wall_s": float(ckpt["wall_s"]), "chunk": PACK_CHUNK,
         "buffer_sha256": {k: _sha256_array(buf[k].numpy()) for k in _BUFFER_KEYS},
@@ -713,8 +717,7 @@ def unpack_run(pack_dir: str | os.PathLike, run_dir: str | os.PathLike, progress
     step = int(meta["env_step"])
     run_path = out / RUN_FILE
     if run_path.is_file():
-        old = {k: v for k, v in json.loads(run_path.read_text()).items() if k not in ("env_steps", "versions")}
-        if old != meta["run"]:
+        if _run_identity(json.loads(run_path.read_text())) != meta["run"]:
             raise ConfigError(f"run_dir: {out} holds a different run than the pack {pack}; use another run_dir")
     (out / "snapshots").mkdir(parents=True, exist_ok=True)
     lock = try_lock(out / BEHAVIOUR_LOCK_FILE, tries=1)
