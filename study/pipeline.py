@@ -17,6 +17,9 @@ first line with runs left goes next: a line whose datasets appear later (the dat
 place in the order, and the file may be edited while the queue runs. When every line with runs left waits
 for a dataset, the queue polls every ``POLL_S`` seconds; it ends when no line has runs left. A sweep that
 ends with runs of its line still unfinished (a failed run) is not tried again by the same queue process.
+With ``ZNSAC_UNTIL`` set (``+170m`` or an ISO time, UTC: ``znsac.sweep.parse_until``, read once at the
+start) every sweep gets ``--until``: it starts only the stacks expected to finish by then and defers the
+rest, and the queue ends when that time has passed or no line has a run that fits.
 """
 
 from __future__ import annotations
@@ -103,10 +106,15 @@ def _read_queue(path: Path) -> list[tuple[str, str, list[str]]]:
     return lines
 
 
-def queue(path: Path) -> None:
+def queue(path: Path, until: float | None = None) -> None:
     tried: set[tuple] = set()
     waiting_for: str | None = None
+    if until is not None:
+        say(f"queue: starting only what should finish by {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime(until))}")
     while True:
+        if until is not None and time.time() >= until:
+            say("queue stopped: past ZNSAC_UNTIL")
+            return
         todo, waiting = None, []
         for grid, patterns, algos in _read_queue(path):
             key = (grid, patterns, tuple(algos))
@@ -120,18 +128,21 @@ def queue(path: Path) -> None:
                 waiting.append(f"{grid} {patterns} ({', '.join(missing)})")
         if todo is None:
             if not waiting:
-                say("queue done: no line has runs left")
+                say("queue done: no line has runs left" if until is None or not tried
+                    else "queue done: no line has runs left that fit before ZNSAC_UNTIL")
                 return
             if waiting_for != "; ".join(waiting):
                 waiting_for = "; ".join(waiting)
                 say(f"waiting for datasets: {waiting_for}")
-            time.sleep(POLL_S)
+            time.sleep(POLL_S if until is None else min(POLL_S, max(1.0, until - time.time())))
             continue
         grid, made, algos, key = todo
         line = f"{grid} {','.join(made)}" + (f" {','.join(algos)}" if algos else "")
         say(f"sweep {line}")
         cmd = [str(REPO / ".venv" / "bin" / "znsac"), "sweep", grid, "--budget", "reduced", "--datasets",
                ",".join(made), "--workers", "1", "--results", "data/results"] + (["--algos", ",".join(algos)] if algos else [])
+        if until is not None:
+            cmd += ["--until", time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(until))]
         code = subprocess.call(cmd, cwd=REPO, stdin=subprocess.DEVNULL)
         left = _runs_left(grid, made, algos)
         say(f"sweep {line}: exit {code}, {left} runs left")
@@ -146,6 +157,10 @@ if __name__ == "__main__":
     if len(sys.argv) >= 3 and sys.argv[1] == "data":
         data(sys.argv[2:])
     elif len(sys.argv) in (2, 3) and sys.argv[1] == "queue":
-        queue(Path(sys.argv[2]) if len(sys.argv) == 3 else REPO / "study" / "queue.txt")
+        from znsac.sweep import parse_until
+
+        until = os.environ.get("ZNSAC_UNTIL")
+        queue(Path(sys.argv[2]) if len(sys.argv) == 3 else REPO / "study" / "queue.txt",
+              until=parse_until(until) if until else None)
     else:
         sys.exit(__doc__)

@@ -8,6 +8,7 @@
 #   study/run.sh sweep GRID DATASETS [ALGOS]  a sweep at the reduced budget into data/results/
 #   study/run.sh pipeline TASK [TASK ...]     per task in turn: behaviour, select, datasets (study/pipeline.py)
 #   study/run.sh queue [FILE]                 the sweeps of study/queue.txt in its order, re-read after each sweep
+#                                             (ZNSAC_UNTIL=+170m: only the stacks that finish by then; pipeline.py)
 #   study/run.sh pack TASK                    the behaviour run's last checkpoint as a small pack in data/runpacks/
 #   study/run.sh status                       where the behaviour runs and the sweeps stand
 #

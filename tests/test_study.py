@@ -89,6 +89,35 @@ def test_the_file_is_read_again_after_every_sweep(pipeline, monkeypatch, tmp_pat
     assert calls == [("table1", ("hopper-medium",)), ("rho_sweep", ("hopper-random",))]
 
 
+def test_with_a_deadline_every_sweep_gets_until_and_the_queue_stops_once_it_has_passed(pipeline, monkeypatch,
+                                                                                       tmp_path):
+    q = tmp_path / "queue.txt"
+    q.write_text("table1 hopper-medium a\nablation hopper-medium\nrho_sweep hopper-medium\n")
+    made = {"hopper-medium": True}
+    left = {("table1", "hopper-medium"): 3, ("ablation", "hopper-medium"): 2, ("rho_sweep", "hopper-medium"): 9}
+    clock = [1_000_000.0]
+    untils = []
+
+    def train(grid, d):  # each sweep takes an hour; the first one defers a run it had no time for
+        clock[0] += 3600
+        return 1 if grid == "table1" else 0
+
+    calls, _ = fake_study(pipeline, monkeypatch, made, left, train=train)
+    inner = pipeline.subprocess.call
+
+    def call(cmd, **kw):
+        untils.append(cmd[cmd.index("--until") + 1])
+        return inner(cmd, **kw)
+
+    monkeypatch.setattr(pipeline.subprocess, "call", call)
+    monkeypatch.setattr(pipeline.time, "time", lambda: clock[0])
+    pipeline.queue(q, until=clock[0] + 1.5 * 3600)
+    # the table1 line (a run deferred) is not retried; the ablation line runs; then the deadline has passed
+    assert calls == [("table1", ("hopper-medium",)), ("ablation", ("hopper-medium",))]
+    from znsac.sweep import parse_until
+    assert [parse_until(u) for u in untils] == [1_000_000.0 + 1.5 * 3600] * 2
+
+
 def test_run_sh_status_gives_each_behaviour_runs_rate_and_time_left(tmp_path):
     import json
     import subprocess

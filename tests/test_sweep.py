@@ -237,6 +237,47 @@ def test_compute_left_uses_the_measured_speed_of_long_attempts(tmp_path):
     assert st.rate_source == "measured" and st.cpu_hours_left == pytest.approx(0.02 * 100_000 / 3600)
 
 
+# --------------------------------------------------------------------------- a deadline
+
+
+def test_parse_until_reads_iso_times_in_utc_and_times_from_now():
+    assert sweep.parse_until("2026-12-16T16:50") == 1797439800.0  # 16:50 UTC
+    assert sweep.parse_until("2026-12-16T17:50+01:00") == 1797439800.0
+    assert sweep.parse_until("+90m", now=1000.0) == 1000.0 + 5400
+    assert sweep.parse_until("+2.5h", now=1000.0) == 1000.0 + 9000
+    for bad in ("16:50:99", "+m", "+-5m", "+nanm", "tomorrow", "+5s"):
+        with pytest.raises(ConfigError, match=r"until: expected an ISO time .* got"):
+            sweep.parse_until(bad)
+
+
+def test_runs_that_fit_takes_the_stacks_runs_in_order_with_the_margin():
+    # a stack of K runs takes about the sum of their times alone; 1.2 x that must fit
+    assert sweep.runs_that_fit([100, 100, 100], 361) == 3
+    assert sweep.runs_that_fit([100, 100, 100], 359) == 2
+    assert sweep.runs_that_fit([100, 100, 100], 240) == 2
+    assert sweep.runs_that_fit([100, 100, 100], 119) == 0
+    assert sweep.runs_that_fit([100, 50], 180, margin=1.0) == 2
+    assert sweep.runs_that_fit([], 10) == 0
+
+
+def test_until_defers_what_would_end_too_late_and_splits_a_stack_that_does_not_fit(tmp_path, data_dir):
+    runs = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-random", algos="td3_bc", seeds="0,1",
+                        data_dir=data_dir, overrides={"hidden": 32, "batch_size": 64, "steps": 60, "eval_every": 0})
+    key = sweep._rate_key(runs[0].config.to_dict())
+    # each run: 60 steps x 1 s = 60 s by estimate, 72 s with the margin
+    past = sweep.run_sweep(runs, workers=1, until=time.time() - 1, rates={key: 1.0}, log=lambda m: None)
+    assert sorted(past.deferred) == sorted(r.name for r in runs) and past.done == [] and past.ok
+    assert all(not sweep.read_attempts(r.out) for r in runs)  # never started
+    logs = []
+    split = sweep.run_sweep(runs, workers=1, until=time.time() + 100, rates={key: 1.0}, log=logs.append)
+    # the stack of 2 (144 s) does not fit in 100 s: one run starts, the other after it, when 72 s still fit
+    assert sorted(split.done) == sorted(r.name for r in runs) and split.deferred == []
+    assert [len(a["group"]) for r in runs for a in sweep.read_attempts(r.out) if a["event"] == "start"] == [1, 1]
+    assert any("1 of a stack of 2 would end after --until" in m for m in logs)
+    with pytest.raises(ConfigError, match="until: only the local backend"):
+        sweep.run_sweep(runs, backend="ray", until=time.time())
+
+
 # --------------------------------------------------------------------------- failures
 
 

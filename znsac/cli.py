@@ -177,15 +177,17 @@ def _cmd_sweep(ns) -> int:
         print(f"{len(runs)} runs, about {secs / 3600:,.1f} CPU-hours")
         return 0
     try:
+        until = sweep.parse_until(ns.until) if ns.until is not None else None
         report = sweep.run_sweep(runs, backend=ns.backend, workers=ns.workers, address=ns.address,
-                                 group_size=ns.group_size, grid=ns.target, budget=ns.budget)
+                                 group_size=ns.group_size, grid=ns.target, budget=ns.budget, until=until)
     except KeyboardInterrupt:
         print("znsac sweep: interrupted; the same command resumes the sweep (finished runs are kept, the others "
               "resume from their last checkpoints)", file=sys.stderr)
         return 130
     print(f"znsac sweep: {ns.target} --budget {ns.budget}: {len(report.skipped) + len(report.done)} done, "
           f"{len(report.diverged)} diverged, {len(report.failed)} failed, {len(report.busy)} held elsewhere, "
-          f"of {report.total} runs ({report.wall_s:.1f} s)")
+          + (f"{len(report.deferred)} deferred (past --until), " if report.deferred else "")
+          + f"of {report.total} runs ({report.wall_s:.1f} s)")
     for name, error in report.failed.items():
         print(f"  failed: {name}: {error}")
     return 0 if report.ok else 1
@@ -288,6 +290,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="processes at a time (local) or CPUs of a local Ray instance "
                                                "(default: all cores)")
     p.add_argument("--group-size", type=int, default=8, help="most runs stacked in one process (default 8)")
+    p.add_argument("--until", metavar="TIME",
+                   help="start only what should finish by TIME (ISO, UTC: 2026-12-16T16:50; or +170m, +2.5h), at "
+                        "the measured speed of earlier runs; the rest is deferred (local backend)")
     p.add_argument("--datasets", help="comma-separated names or patterns (hopper-*, hopper-medium-v2)")
     p.add_argument("--algos", help="comma-separated subset of the grid's algorithms")
     p.add_argument("--seeds", help="seeds, e.g. 0,1 or 0-4 (default: the budget's)")

@@ -22,6 +22,15 @@ where they stand. The results directory is the whole state:
 A failed run (an exception, or its worker process died) is reported with its error and retried
 once, alone; it never stops the rest of the sweep.
 
+A deadline (``until``, ``znsac sweep --until``; local backend): a group starts only if it is expected
+to finish before it, at the measured speed of earlier runs (:func:`core_s_per_step`) times
+:data:`UNTIL_MARGIN`; a group that does not fit starts with as many of its runs as fit, and the rest
+waits for the next free worker, where it is measured against the time then left. What fits nowhere is
+*deferred*: reported, never started, its directory untouched. For sessions that end at a known time on
+a machine that may not come back: a run killed at the end loses everything since its last checkpoint
+when the checkpoint does not survive, and a smaller stack costs little (K = 4 and 8 train at about the
+same core-seconds per run-step, ``make bench``).
+
 Backends. ``local``: ``workers`` processes (one torch thread each), each training one group of runs
 at a time; runs that differ only in seed, dataset of one task and rho (``train.STACKABLE_FIELDS``) and
 resume from the same step train together on stacked networks, up to ``group_size`` per process
@@ -325,6 +334,43 @@ DEFAULT_CORE_S_PER_STEP: dict[str, float] = {"td3_bc": 0.0058, "sac_bc": 0.0096,
 _FALLBACK_CORE_S_PER_STEP = 0.0060
 #: Attempts shorter than this are not a measure of speed (start-up and evaluations dominate them).
 MIN_MEASURED_STEPS = 5_000
+#: A deadline's allowance over the estimated time of a group (the machine's load varies; the
+#: measured speeds are medians).
+UNTIL_MARGIN = 1.2
+
+
+def parse_until(text: str, now: float | None = None) -> float:
+    """``--until`` as epoch seconds: an ISO time (``2026-12-16T16:50``, UTC unless it names an
+    offset) or a time from ``now`` (``+170m``, ``+2.5h``). ConfigError otherwise."""
+    import datetime as dt
+
+    text = str(text).strip()
+    now = time.time() if now is None else now
+    if text.startswith("+") and text[-1:] in ("m", "h"):
+        with contextlib.suppress(ValueError):
+            amount = float(text[1:-1])
+            if math.isfinite(amount) and amount >= 0:
+                return now + amount * (60 if text[-1] == "m" else 3600)
+    else:
+        with contextlib.suppress(ValueError):
+            when = dt.datetime.fromisoformat(text)
+            if when.tzinfo is None:
+                when = when.replace(tzinfo=dt.timezone.utc)
+            return when.timestamp()
+    raise ConfigError(f"until: expected an ISO time (2026-12-16T16:50, UTC) or +MINUTESm / +HOURSh, got {text!r}")
+
+
+def runs_that_fit(run_seconds: Sequence[float], left_s: float, margin: float = UNTIL_MARGIN) -> int:
+    """How many of a stack's runs, taken in order, finish within ``left_s`` seconds: the largest ``m``
+    with ``margin * sum(run_seconds[:m]) <= left_s`` (a stack of K runs takes about the sum of their
+    times alone: the rates are core-seconds per run-step)."""
+    total, m = 0.0, 0
+    for secs in run_seconds:
+        total += secs
+        if margin * total > left_s:
+            break
+        m += 1
+    return m
 
 
 def _rate_key(config: dict) -> tuple:
@@ -737,11 +783,15 @@ class _LocalBackend:
         self.queue: deque[Group] = deque()
         self.idle: list[tuple] = []          # (process, connection)
         self.busy: dict[Any, tuple] = {}     # process sentinel -> (process, connection, group)
+        #: ``admit(group) -> (runs to start now, runs left)``, asked when a worker is free (a deadline)
+        self.admit: Callable[[Group], tuple[Group | None, Group | None]] | None = None
+        self.deferred: list[Group] = []      # groups that admit left with nothing to start
 
     def submit(self, group: Group) -> None:
         self.queue.append(group)
 
     def pending(self) -> int:
+        self._fill()
         return len(self.queue) + len(self.busy)
 
     def _start_worker(self) -> tuple:
@@ -753,8 +803,15 @@ class _LocalBackend:
 
     def _fill(self) -> None:
         while self.queue and len(self.busy) < self.workers:
-            proc, conn = self.idle.pop() if self.idle else self._start_worker()
             group = self.queue.popleft()
+            if self.admit is not None:
+                group, rest = self.admit(group)
+                if rest is not None:
+                    # the next free worker measures the rest against the time then left
+                    (self.queue.appendleft if group is not None else self.deferred.append)(rest)
+                if group is None:
+                    continue
+            proc, conn = self.idle.pop() if self.idle else self._start_worker()
             conn.send(group.payload(self.name))
             self.busy[proc.sentinel] = (proc, conn, group)
 
@@ -866,6 +923,7 @@ class SweepReport:
     diverged: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
     busy: list[str] = field(default_factory=list)
+    deferred: list[str] = field(default_factory=list)  # not started: they would end after ``until``
     wall_s: float = 0.0
 
     @property
@@ -891,7 +949,8 @@ def write_manifest(runs: Sequence[RunSpec], grid: str, budget: str) -> None:
 
 def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int | None = None,
               address: str | None = None, group_size: int = GROUP_SIZE, grid: str = "custom",
-              budget: str = "custom", log: Callable[[str], None] = print) -> SweepReport:
+              budget: str = "custom", until: float | None = None, rates: dict[tuple, float] | None = None,
+              log: Callable[[str], None] = print) -> SweepReport:
     """Train every unfinished run of ``runs``; finished runs are skipped, killed ones resume.
 
     Args:
@@ -899,6 +958,10 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
       workers: processes at a time (local), CPUs of the local Ray instance; default all cores.
       address: a Ray cluster's address (``auto``, ``ray://host:10001``); None starts a local instance.
       group_size: most runs stacked in one process (1: one run per process).
+      until: a deadline, epoch seconds (:func:`parse_until`; local backend): only what is expected to
+        finish before it starts, the rest is ``deferred`` (see the module docstring).
+      rates: core-seconds per run-step for ``until``'s estimates (:func:`measured_rates`), by default
+        those measured under the runs' results roots.
     Returns:
       A SweepReport; failures are in it (and in each run's sweep_error.json), never raised.
     """
@@ -909,6 +972,8 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
         raise ConfigError(f"backend: must be local or ray, got {backend!r}")
     if address and backend != "ray":
         raise ConfigError("address: only the ray backend joins a cluster")
+    if until is not None and backend != "local":
+        raise ConfigError("until: only the local backend starts groups one at a time (a deadline needs that)")
     workers = workers or os.cpu_count() or 1
     t0 = time.perf_counter()
     report = SweepReport(total=len(runs))
@@ -958,6 +1023,28 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
         + (f"; {resumed} runs resume from a checkpoint" if resumed else ""))
 
     engine = _LocalBackend(workers) if backend == "local" else _RayBackend(address, workers, log)
+    if until is not None:
+        if rates is None:
+            rates = measured_rates({r.out.parents[2] for r in todo})
+
+        def run_s(r: RunSpec) -> float:
+            return core_s_per_step(r.config, rates)[0] * max(0, r.config.steps - starts[r.name])
+
+        def admit(group: Group) -> tuple[Group | None, Group | None]:
+            left = until - time.time()
+            m = runs_that_fit([run_s(r) for r in group.runs], left)
+            if m < len(group.runs):
+                log(f"znsac sweep: {len(group.runs) - m} of a stack of {len(group.runs)} would end after --until "
+                    f"(about {sum(run_s(r) for r in group.runs) / 60:.0f} min for the stack, {max(left, 0) / 60:.0f} "
+                    f"min left)" + (f"; starting {m}" if m else ""))
+            start = Group(group.runs[:m], attempt=group.attempt) if m else None
+            rest = Group(group.runs[m:], attempt=group.attempt) if m < len(group.runs) else None
+            for g in (start, rest):
+                if g is not None:
+                    g.memory_bytes = group_memory_bytes(g, files)
+            return start, rest
+
+        engine.admit = admit
     finished = 0
     try:
         for g in groups:
@@ -1000,6 +1087,9 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
                     + (f", score {score:.1f}" if isinstance(score, float) and math.isfinite(score) else ""))
     finally:
         engine.close()
+    report.deferred = [r.name for g in getattr(engine, "deferred", []) for r in g.runs]
+    if report.deferred:
+        log(f"znsac sweep: {len(report.deferred)} runs deferred: they would end after --until")
     report.wall_s = time.perf_counter() - t0
     return report
 
