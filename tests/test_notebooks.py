@@ -369,14 +369,23 @@ def test_a_misspelled_dataset_is_an_error_not_a_smoke_set(tmp_path):
                       results_dir=str(tmp_path))
 
 
-def test_precision_verdict_waits_for_every_pair_of_the_grid():
+def test_precision_verdict_waits_for_every_dataset_of_the_grid_algorithm_by_algorithm():
     from znsac import sweep
 
     grid = sweep.GRIDS["bf16_check"]
-    pairs = [(book.ALGO_LABELS[a], book.canonical_dataset(d)) for a in grid.algos for d in grid.datasets]
-    rows = pd.DataFrame([{"algorithm": a, "dataset": d, "inside fp32 range": True} for a, d in pairs])
-    assert book.precision_verdict(rows) == "every row inside the fp32 range: bf16 passes on these runs"
-    assert book.precision_verdict(rows.iloc[:1]).startswith("not decided yet: the 1 rows with runs lie inside")
-    assert f"{len(pairs) - 1} of the grid's {len(pairs)}" in book.precision_verdict(rows.iloc[:1])
-    one_out = rows.assign(**{"inside fp32 range": [False] + [True] * (len(rows) - 1)})
-    assert book.precision_verdict(one_out.iloc[:2]) == "1 of 2 rows outside the fp32 range: bf16 does not pass"
+    assert "bcq" in grid.algos
+    datasets = [book.canonical_dataset(d) for d in grid.datasets]
+    rows = pd.DataFrame([{"algorithm": book.ALGO_LABELS[a], "dataset": d, "inside fp32 range": True}
+                         for a in grid.algos for d in datasets])
+    bcq = rows["algorithm"] == "BCQ"
+    assert book.precision_verdict(rows, "bcq") == "every row inside the fp32 range: bf16 passes for BCQ on these runs"
+    first = rows[bcq].iloc[:1]
+    assert book.precision_verdict(first, "bcq").startswith("not decided yet for BCQ: the 1 rows with runs lie inside")
+    assert f"{len(datasets) - 1} of the grid's {len(datasets)} datasets" in book.precision_verdict(first, "bcq")
+    # One algorithm's row outside the range fails that algorithm only.
+    td3_out = rows.assign(**{"inside fp32 range": ~(rows["algorithm"] == "TD3-BC") | (rows.index > 0)})
+    assert book.precision_verdict(td3_out, "td3_bc") == f"1 of {len(datasets)} rows outside the fp32 range: bf16 does not pass for TD3-BC"
+    assert book.precision_verdict(td3_out, "bcq").startswith("every row inside the fp32 range")
+    assert book.precision_verdict(rows.iloc[:0], "znsac_bc").startswith("not decided yet for ZNSAC-BC: the 0 rows")
+    with pytest.raises(ConfigError, match="algo: 'iql' is not in the bf16_check grid"):
+        book.precision_verdict(rows, "iql")

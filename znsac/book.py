@@ -613,22 +613,28 @@ def precision_comparison(results_dir: str | os.PathLike = DEFAULT_RESULTS) -> pd
     return pd.DataFrame(rows)
 
 
-def precision_verdict(cmp: pd.DataFrame) -> str:
-    """The bf16 side-by-side's verdict from ``precision_comparison``: bf16 passes only when every
-    (algorithm, dataset) pair of the ``bf16_check`` grid has runs and every row lies inside the fp32
-    range; one row outside fails it; otherwise it is not decided yet."""
+def precision_verdict(cmp: pd.DataFrame, algo: str) -> str:
+    """The bf16 side-by-side's verdict for one algorithm (``algo``, a ``Config.algo`` of the
+    ``bf16_check`` grid) from ``precision_comparison``: bf16 passes for it only when each of the
+    grid's datasets has its rows and every one lies inside the fp32 range; one row outside fails it;
+    otherwise it is not decided yet. Algorithm by algorithm, because bf16 is worth having where it
+    is fast (BCQ) whatever it does to another algorithm's numbers."""
     from znsac import sweep
 
     grid = sweep.GRIDS["bf16_check"]
-    wanted = {(ALGO_LABELS.get(a, a), canonical_dataset(d)) for a in grid.algos for d in grid.datasets}
-    have = set(zip(cmp["algorithm"], cmp["dataset"])) & wanted if not cmp.empty else set()
-    outside = int((~cmp["inside fp32 range"].astype(bool)).sum()) if not cmp.empty else 0
+    if algo not in grid.algos:
+        raise ConfigError(f"algo: {algo!r} is not in the bf16_check grid ({', '.join(grid.algos)})")
+    label = ALGO_LABELS.get(algo, algo)
+    wanted = {canonical_dataset(d) for d in grid.datasets}
+    mine = cmp[cmp["algorithm"] == label] if not cmp.empty else cmp
+    have = set(mine["dataset"]) & wanted if not mine.empty else set()
+    outside = int((~mine["inside fp32 range"].astype(bool)).sum()) if not mine.empty else 0
     if outside:
-        return f"{outside} of {len(cmp)} rows outside the fp32 range: bf16 does not pass"
+        return f"{outside} of {len(mine)} rows outside the fp32 range: bf16 does not pass for {label}"
     if len(have) < len(wanted):
-        return (f"not decided yet: the {len(cmp)} rows with runs lie inside the fp32 range; {len(wanted) - len(have)} "
-                f"of the grid's {len(wanted)} algorithm-dataset pairs have no bf16 runs yet")
-    return "every row inside the fp32 range: bf16 passes on these runs"
+        return (f"not decided yet for {label}: the {len(mine)} rows with runs lie inside the fp32 range; "
+                f"{len(wanted) - len(have)} of the grid's {len(wanted)} datasets have no bf16 runs yet")
+    return f"every row inside the fp32 range: bf16 passes for {label} on these runs"
 
 
 def fmt(x: float, digits: int = 1) -> str:

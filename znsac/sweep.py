@@ -174,10 +174,11 @@ GRIDS: dict[str, Grid] = {
                         "breaks ZNSAC-BC? (not in the paper)",
                         algos=("sac_bc",), datasets=ABLATION_DATASETS, q_normalizations=("mean_abs", "zscore"),
                         rhos=ABLATION_RHOS, fixed=(("auto_alpha", False), ("alpha_init", FIXED_ALPHA))),
-    "bf16_check": Grid("bf16_check", "ZNSAC-BC and TD3-BC with bf16 autocast on the ablation's three datasets: "
-                       "the side-by-side with Table 1's fp32 runs (same seeds) that bf16 must pass before it "
-                       "is used for study numbers",
-                       algos=("td3_bc", "znsac_bc"), datasets=ABLATION_DATASETS, fixed=(("precision", "bf16"),)),
+    "bf16_check": Grid("bf16_check", "TD3-BC, ZNSAC-BC and BCQ with bf16 autocast on the ablation's three datasets: "
+                       "the side-by-side with Table 1's fp32 runs (same seeds) that bf16 must pass, algorithm by "
+                       "algorithm, before it is used for that algorithm's study numbers (BCQ, whose step is its "
+                       "VAE decoder and critics on 10 samples of every next state, gains the most)",
+                       algos=("td3_bc", "znsac_bc", "bcq"), datasets=ABLATION_DATASETS, fixed=(("precision", "bf16"),)),
 }
 
 
