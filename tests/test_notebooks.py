@@ -179,8 +179,8 @@ def test_final_metric_averages_the_last_or_first_fraction_of_each_run():
     assert first.to_dict() == {"a": 1.0, "b": 101.0}  # mean of the first 3
     assert book.final_metric(frame, "alpha", 0.01)["alpha"].tolist() == [9.0, 109.0]  # at least one row
 
-def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5):
-    cfg = Config(algo=algo, dataset=dataset, seed=seed, steps=steps, final_evals=2, rho=rho)
+def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5, precision="fp32"):
+    cfg = Config(algo=algo, dataset=dataset, seed=seed, steps=steps, final_evals=2, rho=rho, precision=precision)
     run = root / book.run_dir_name(cfg)
     run.mkdir(parents=True)
     results.atomic_write_json(run / results.CONFIG_FILE, {"config": cfg.to_dict(), "meta": {"env": "hopper"}})
@@ -312,6 +312,7 @@ def test_study_progress_counts_finished_and_shared_runs(tmp_path):
     from znsac import sweep
 
     assert book.study_progress(tmp_path)["finished"].tolist() == [0, 0, 0, 0, 0]
+    assert book.study_progress(tmp_path)["of them bf16"].tolist() == [0, 0, 0, 0, 0]
     for seed in (0, 1, 2):
         (spec,) = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium", algos="td3_bc", seeds=str(seed))
         spec.out.mkdir(parents=True)
@@ -353,6 +354,63 @@ def test_precision_comparison_and_bf16_kept_out_of_the_study(tmp_path):
     assert book.precision_comparison(tmp_path / "fp32").empty
     t = book.compute_table(book.all_records(tmp_path)[1])
     assert sorted(t["precision"]) == ["bf16", "fp32"] and t["runs"].tolist() == [3, 3]
+
+
+def _bf16_side_by_side(root, algo, bf16_scores=(50.0, 50.0, 50.0)):
+    """fp32 runs at 40 / 50 / 60 and bf16 twins at ``bf16_scores`` on each dataset of bf16_check."""
+    from znsac import sweep
+
+    for d, s16 in zip(sweep.GRIDS["bf16_check"].datasets, bf16_scores, strict=True):
+        for seed, s32 in enumerate((40.0, 50.0, 60.0)):
+            fake_run(root / "table1", algo, d, seed, 1000, [s32, s32])
+            fake_run(root / "bf16_check", algo, d, seed, 1000, [s16, s16], precision="bf16")
+
+
+def test_study_reads_bf16_runs_only_of_algorithms_that_passed_and_only_where_fp32_is_missing(tmp_path):
+    _bf16_side_by_side(tmp_path, "td3_bc")
+    assert book.bf16_passed(tmp_path) == {"td3_bc"}
+    new16 = fake_run(tmp_path / "table1_bf16", "td3_bc", "hopper-expert", 0, 1000, [90.0, 90.0], precision="bf16")
+    fake_run(tmp_path / "table1_bf16", "sac_bc", "hopper-expert", 0, 1000, [80.0, 80.0], precision="bf16")
+    fake_run(tmp_path / "table1", "td3_bc", "walker2d-expert", 0, 1000, [70.0, 70.0])
+    fake_run(tmp_path / "table1_bf16", "td3_bc", "walker2d-expert", 0, 1000, [10.0, 10.0], precision="bf16")
+    variants = [("td3_bc", "mean_abs"), ("sac_bc", "mean_abs")]
+    study = book.find_study_runs(tmp_path, variants)
+    bf16 = [r for r in study if book.run_precision(r) == "bf16"]
+    # the check's twins stay out (their fp32 runs exist), SAC-BC's bf16 run too (no side-by-side),
+    # and on walker2d-expert the fp32 run stands, not its bf16 twin
+    assert [str(r.path) for r in bf16] == [str(new16)]
+    assert len(study) == 9 + 1 + 1
+    runs = book.Runs("study", study)
+    assert runs.describe().endswith("; precision: 10 fp32, 1 in bf16 autocast (TD3-BC: bf16 passed its "
+                                    "side-by-side with fp32)")
+    assert "precision" not in book.Runs("study", [r for r in study if r not in bf16]).describe()
+    assert len(book.find_study_runs(tmp_path, variants, precision="fp32")) == 10
+    assert len(book.find_study_runs(tmp_path, variants, precision=None)) == 9 + 9 + 2 + 2
+    with pytest.raises(ConfigError, match="precision: 'fp16' is not one of study, fp32, bf16 or None"):
+        book.find_study_runs(tmp_path, variants, precision="fp16")
+
+
+def test_a_bf16_row_outside_the_fp32_range_keeps_that_algorithm_in_fp32(tmp_path):
+    _bf16_side_by_side(tmp_path, "td3_bc", bf16_scores=(50.0, 61.0, 50.0))
+    fake_run(tmp_path / "table1_bf16", "td3_bc", "hopper-expert", 0, 1000, [90.0, 90.0], precision="bf16")
+    assert book.bf16_passed(tmp_path) == set()
+    assert book.precision_decision(book.precision_comparison(tmp_path), "td3_bc")[0] == "fails"
+    study = book.find_study_runs(tmp_path, [("td3_bc", "mean_abs")])
+    assert len(study) == 9 and {book.run_precision(r) for r in study} == {"fp32"}
+
+
+def test_study_progress_counts_bf16_twins_of_algorithms_that_passed(tmp_path):
+    from znsac import sweep
+
+    _bf16_side_by_side(tmp_path, "td3_bc")
+    assert book.bf16_passed(tmp_path) == {"td3_bc"}
+    for algo in ("td3_bc", "bcq"):  # BCQ has no side-by-side here: its bf16 run is not counted
+        (spec,) = sweep.expand("table1_bf16", "reduced", tmp_path, datasets="hopper-expert", algos=algo, seeds="0")
+        spec.out.mkdir(parents=True)
+        results.atomic_write_json(spec.out / results.CONFIG_FILE, {"config": spec.config.to_dict(), "meta": {}})
+        results.atomic_write_json(spec.out / results.DONE_FILE, {"status": "done", "steps": spec.config.steps})
+    p = book.study_progress(tmp_path).set_index("grid", append=True)
+    assert p["finished"].tolist()[:2] == [1, 0] and p["of them bf16"].tolist()[:2] == [1, 0]
 
 
 def test_study_pages_state_the_budget_beside_the_papers(tmp_path):

@@ -309,13 +309,21 @@ SIDE_STUDY_FIELDS = ("auto_alpha", "alpha_init")
 
 def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str, str]],
                     datasets: Sequence[str] | None = None, rhos: Sequence[float] | None = None,
-                    precision: str | None = "fp32", settings: dict | None = None) -> list[results.RunRecord]:
+                    precision: str | None = "study", settings: dict | None = None) -> list[results.RunRecord]:
     """The finished runs under ``results_dir`` of the given ``(algo, q_normalization)`` variants,
     on ``datasets`` (canonical names compared; None: any) at ``rhos`` (None: any), trained in
-    ``precision`` (default fp32: the bf16 side-by-side runs never enter the study's numbers; None:
-    any), with ``settings`` (default: the Config defaults of ``SIDE_STUDY_FIELDS``, so that the
-    fixed-temperature runs stay out of Table 1). Where one variant, dataset and rho has runs of
-    several budgets, only the largest budget is kept."""
+    ``precision``, with ``settings`` (default: the Config defaults of ``SIDE_STUDY_FIELDS``, so that
+    the fixed-temperature runs stay out of Table 1). Where one variant, dataset and rho has runs of
+    several budgets, only the largest budget is kept.
+
+    ``precision``: ``"fp32"``, ``"bf16"``, None (any), or ``"study"`` (the default, what the study's
+    pages read): every fp32 run, and a bf16 run only if its algorithm's bf16 side-by-side passes
+    (``bf16_passed``) and no fp32 run of the same config exists (so the ``bf16_check`` twins never
+    enter, and an fp32 run is always preferred)."""
+    from znsac.config import PRECISIONS
+
+    if precision not in (None, "study", *PRECISIONS):
+        raise ConfigError(f"precision: {precision!r} is not one of study, {', '.join(PRECISIONS)} or None")
     defaults = Config()
     settings = {name: getattr(defaults, name) for name in SIDE_STUDY_FIELDS} | dict(settings or {})
     want = {(canonical_algo(a, n), n) for a, n in variants}
@@ -329,7 +337,7 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
             continue
         if rhos is not None and c["algo"] not in BASELINES and not any(math.isclose(c["rho"], r) for r in rhos):
             continue
-        if precision is not None and c.get("precision", "fp32") != precision:
+        if precision not in (None, "study") and run_precision(rec) != precision:
             continue
         if any(c.get(name, getattr(defaults, name)) != value for name, value in settings.items()):
             continue
@@ -338,10 +346,10 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
     # into two places would count twice
     unique: dict[str, results.RunRecord] = {}
     for rec in sorted(recs, key=lambda r: str(r.path)):
-        ident = results.run_identity(rec.config)
-        ident["dataset"] = canonical_dataset(ident["dataset"])
-        unique.setdefault(json.dumps(ident, sort_keys=True, default=str), rec)
+        unique.setdefault(_identity_key(rec.config), rec)
     recs = list(unique.values())
+    if precision == "study":
+        recs = _study_precision(recs, results_dir)
     best: dict[tuple, int] = {}
     for rec in recs:
         c = rec.config
@@ -350,6 +358,32 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
     return [r for r in recs if int(r.config["steps"]) == best[(r.config["algo"], r.config["q_normalization"],
                                                                  canonical_dataset(r.config["dataset"]),
                                                                  float(r.config["rho"]))]]
+
+
+def run_precision(rec: results.RunRecord) -> str:
+    """A run's ``precision`` (fp32 for records older than the field)."""
+    return rec.config.get("precision", "fp32")
+
+
+def _identity_key(config: dict, *, drop: Sequence[str] = ()) -> str:
+    """``results.run_identity`` as a string, the dataset canonical (a run read from two places, or
+    under two names of one dataset, has one key), without the fields ``drop``."""
+    ident = results.run_identity(config)
+    for name in drop:
+        ident.pop(name, None)
+    ident["dataset"] = canonical_dataset(ident["dataset"])
+    return json.dumps(ident, sort_keys=True, default=str)
+
+
+def _study_precision(recs: list[results.RunRecord], results_dir) -> list[results.RunRecord]:
+    """``find_study_runs``' ``"study"`` policy on records of one run each (see there)."""
+    fp32 = [r for r in recs if run_precision(r) == "fp32"]
+    have = {_identity_key(r.config, drop=("precision",)) for r in fp32}
+    bf16 = [r for r in recs if run_precision(r) == "bf16" and _identity_key(r.config, drop=("precision",)) not in have]
+    if not bf16:
+        return fp32
+    passed = bf16_passed(results_dir)
+    return fp32 + [r for r in bf16 if canonical_algo(r.config["algo"], r.config["q_normalization"]) in passed]
 
 
 @dataclass
@@ -404,8 +438,14 @@ class Runs:
         ds = sorted({canonical_dataset(r.config["dataset"]) for r in self.records})
         where = {"study": "committed run records", "smoke": SMOKE_LABEL,
                  "trained": "runs trained or found for the parameters given"}[self.source]
-        return (f"{len(self.records)} runs ({where}); datasets: {', '.join(ds)}; "
+        text = (f"{len(self.records)} runs ({where}); datasets: {', '.join(ds)}; "
                 f"budgets: {', '.join(f'{s:,}' for s in steps)} steps (the paper: {Config().steps:,})")
+        bf16 = [r for r in self.records if run_precision(r) == "bf16"]
+        if bf16:
+            algos = sorted({variant_label(r.config["algo"], r.config["q_normalization"]) for r in bf16})
+            text += (f"; precision: {len(self.records) - len(bf16)} fp32, {len(bf16)} in bf16 autocast "
+                     f"({', '.join(algos)}: bf16 passed its side-by-side with fp32)")
+        return text
 
     def banner(self):
         """An HTML note saying where the numbers below come from (a warning for a smoke set)."""
@@ -588,11 +628,15 @@ def verdict_table(claims: Sequence[tuple[str, stats.Comparison]]) -> pd.DataFram
 
 def precision_comparison(results_dir: str | os.PathLike = DEFAULT_RESULTS) -> pd.DataFrame:
     """The bf16 side-by-side (issue: bf16 becomes an option only once its final scores lie inside the
-    fp32 runs' seed spread): for every algorithm and dataset with finished bf16 runs, the fp32 runs of
+    fp32 runs' seed spread): for every algorithm and dataset of the ``bf16_check`` grid with finished
+    bf16 runs at its rho (bf16 study runs elsewhere have no fp32 twin and no row), the fp32 runs of
     the same algorithm, dataset, rho and budget, Table 1's statistic per seed for both, and whether
     the bf16 mean lies inside the fp32 seeds' range ``[min, max]``."""
+    from znsac import sweep
+
     variants = [algo_variant(a) for a in offline_algos()]
-    bf16 = find_study_runs(results_dir, variants, precision="bf16")
+    bf16 = find_study_runs(results_dir, variants, datasets=sweep.GRIDS["bf16_check"].datasets,
+                           rhos=[Config().rho], precision="bf16")  # the grid's own rho
     if not bf16:
         return pd.DataFrame(columns=["algorithm", "dataset", "steps", "fp32 seeds", "fp32 mean", "fp32 min",
                                      "fp32 max", "bf16 seeds", "bf16 mean", "bf16 - fp32", "inside fp32 range"])
@@ -613,12 +657,14 @@ def precision_comparison(results_dir: str | os.PathLike = DEFAULT_RESULTS) -> pd
     return pd.DataFrame(rows)
 
 
-def precision_verdict(cmp: pd.DataFrame, algo: str) -> str:
-    """The bf16 side-by-side's verdict for one algorithm (``algo``, a ``Config.algo`` of the
-    ``bf16_check`` grid) from ``precision_comparison``: bf16 passes for it only when each of the
-    grid's datasets has its rows and every one lies inside the fp32 range; one row outside fails it;
-    otherwise it is not decided yet. Algorithm by algorithm, because bf16 is worth having where it
-    is fast (BCQ) whatever it does to another algorithm's numbers."""
+def precision_decision(cmp: pd.DataFrame, algo: str) -> tuple[str, str]:
+    """The bf16 side-by-side's decision for one algorithm (``algo``, a ``Config.algo`` of the
+    ``bf16_check`` grid) from ``precision_comparison``: ``("passes" | "fails" | "undecided", text)``.
+    Only the grid's datasets count, and only rows with at least 2 fp32 seeds (a bf16 study run of
+    another dataset has no fp32 twin to be compared with). bf16 passes for the algorithm only when
+    each of the grid's datasets has its row and every one lies inside the fp32 range; one row outside
+    fails it; otherwise it is undecided. Algorithm by algorithm, because bf16 is worth having where
+    it is fast (BCQ) whatever it does to another algorithm."""
     from znsac import sweep
 
     grid = sweep.GRIDS["bf16_check"]
@@ -626,15 +672,32 @@ def precision_verdict(cmp: pd.DataFrame, algo: str) -> str:
         raise ConfigError(f"algo: {algo!r} is not in the bf16_check grid ({', '.join(grid.algos)})")
     label = ALGO_LABELS.get(algo, algo)
     wanted = {canonical_dataset(d) for d in grid.datasets}
-    mine = cmp[cmp["algorithm"] == label] if not cmp.empty else cmp
-    have = set(mine["dataset"]) & wanted if not mine.empty else set()
+    mine = cmp[(cmp["algorithm"] == label) & cmp["dataset"].isin(wanted)] if not cmp.empty else cmp
+    if "fp32 seeds" in mine:  # a bf16 run whose fp32 twins are not made yet is not compared yet
+        mine = mine[mine["fp32 seeds"] >= 2]
+    have = set(mine["dataset"]) if not mine.empty else set()
     outside = int((~mine["inside fp32 range"].astype(bool)).sum()) if not mine.empty else 0
     if outside:
-        return f"{outside} of {len(mine)} rows outside the fp32 range: bf16 does not pass for {label}"
+        return "fails", f"{outside} of {len(mine)} rows outside the fp32 range: bf16 does not pass for {label}"
     if len(have) < len(wanted):
-        return (f"not decided yet for {label}: the {len(mine)} rows with runs lie inside the fp32 range; "
-                f"{len(wanted) - len(have)} of the grid's {len(wanted)} datasets have no bf16 runs yet")
-    return f"every row inside the fp32 range: bf16 passes for {label} on these runs"
+        return "undecided", (f"not decided yet for {label}: the {len(mine)} rows with runs lie inside the fp32 "
+                             f"range; {len(wanted) - len(have)} of the grid's {len(wanted)} datasets have no bf16 "
+                             f"runs yet")
+    return "passes", f"every row inside the fp32 range: bf16 passes for {label} on these runs"
+
+
+def precision_verdict(cmp: pd.DataFrame, algo: str) -> str:
+    """``precision_decision``'s text."""
+    return precision_decision(cmp, algo)[1]
+
+
+def bf16_passed(results_dir: str | os.PathLike = DEFAULT_RESULTS) -> set[str]:
+    """The algorithms (``Config.algo``) whose bf16 side-by-side passes on the records under
+    ``results_dir``: their bf16 runs may stand in the study's pages for fp32 runs not made."""
+    from znsac import sweep
+
+    cmp = precision_comparison(results_dir)
+    return {a for a in sweep.GRIDS["bf16_check"].algos if precision_decision(cmp, a)[0] == "passes"}
 
 
 def fmt(x: float, digits: int = 1) -> str:
@@ -859,21 +922,37 @@ STUDY_PARTS: tuple[tuple[str, str, tuple[str, ...] | None], ...] = (
 
 def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str = "reduced") -> pd.DataFrame:
     """How far each part of the study is: per part, the runs it needs (``znsac.sweep.expand``), how
-    many are finished (in their own directory or, shared, in another grid's) and how many datasets
-    have all their runs. Counts files only: nothing is trained."""
+    many are finished (in their own directory or, shared, in another grid's; or as the bf16 twin of
+    the grid ``<grid>_bf16`` for an algorithm whose bf16 side-by-side has passed, as the pages read
+    them), how many of those are bf16, and how many datasets have all their runs. Counts files only:
+    nothing is trained."""
     from znsac import sweep
 
     root = repo_path(results_dir)
     rates = sweep.measured_rates(root) if root.exists() else {}
+    passed: set[str] | None = None
     rows = []
     for part, grid, algos in STUDY_PARTS:
         runs = sweep.expand(grid, budget, root, algos=algos)
         done = [r for r in runs if sweep.is_finished(r.out) or sweep.same_run_elsewhere(r.out, r.config)]
-        per_ds: dict[str, list[bool]] = {}
         finished = {r.name for r in done}
+        in_bf16 = 0
+        if f"{grid}_bf16" in sweep.GRIDS:  # a bf16 twin counts where the book reads it (find_study_runs)
+            twins = {r.name: r for r in sweep.expand(f"{grid}_bf16", budget, root, algos=algos)
+                     if r.name not in finished}
+            twins = {n: r for n, r in twins.items()
+                     if sweep.is_finished(r.out) or sweep.same_run_elsewhere(r.out, r.config)}
+            if twins:
+                passed = bf16_passed(root) if passed is None else passed
+                twins = {n: r for n, r in twins.items()
+                         if canonical_algo(r.config.algo, r.config.q_normalization) in passed}
+                finished |= set(twins)
+                in_bf16 = len(twins)
+        per_ds: dict[str, list[bool]] = {}
         for r in runs:
             per_ds.setdefault(r.dataset, []).append(r.name in finished)
-        rows.append({"part": part, "grid": grid, "runs": len(runs), "finished": len(done),
+        rows.append({"part": part, "grid": grid, "runs": len(runs), "finished": len(finished),
+                     "of them bf16": in_bf16,
                      "datasets complete": f"{sum(all(v) for v in per_ds.values())} of {len(per_ds)}",
                      "CPU-hours left (estimate)": sum(sweep.core_s_per_step(r.config.to_dict(), rates)[0]
                                                       * r.config.steps for r in runs if r.name not in finished)
@@ -889,7 +968,7 @@ def compute_table(records: Sequence[results.RunRecord]) -> pd.DataFrame:
     for r in records:
         done = r.done or {}
         share = max(int(done.get("stacked_runs", 1)), 1)
-        rows.append({"algo": r.config["algo"], "precision": r.config.get("precision", "fp32"),
+        rows.append({"algo": r.config["algo"], "precision": run_precision(r),
                      "steps": int(done.get("steps", r.config["steps"])),
                      "wall_s": float(done.get("wall_s", float("nan"))) / share, "device": r.meta.get("device", "?")})
     df = pd.DataFrame(rows)

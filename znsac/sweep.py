@@ -57,7 +57,7 @@ import time
 import traceback
 import uuid
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
@@ -178,8 +178,21 @@ GRIDS: dict[str, Grid] = {
                        "the side-by-side with Table 1's fp32 runs (same seeds) that bf16 must pass, algorithm by "
                        "algorithm, before it is used for that algorithm's study numbers (BCQ, whose step is its "
                        "VAE decoder and critics on 10 samples of every next state, gains the most)",
-                       algos=("td3_bc", "znsac_bc", "bcq"), datasets=ABLATION_DATASETS, fixed=(("precision", "bf16"),)),
+                       algos=("td3_bc", "sac_bc", "znsac_bc", "bcq"), datasets=ABLATION_DATASETS,
+                       fixed=(("precision", "bf16"),)),
 }
+
+#: The study grids that have a bf16 twin, ``<grid>_bf16``: the same runs with ``precision = bf16``, in
+#: their own directories. An algorithm's runs go there only once ``bf16_check`` passes for it; the
+#: book reads them for such an algorithm where the fp32 run does not exist (``znsac.book.find_study_runs``).
+#: A bf16 twin of a run that ``bf16_check`` made already is that run (``same_run_elsewhere``).
+BF16_TWINS = ("table1", "ablation", "rho_sweep")
+for _name in BF16_TWINS:
+    _g = GRIDS[_name]
+    GRIDS[f"{_name}_bf16"] = replace(
+        _g, name=f"{_name}_bf16", fixed=_g.fixed + (("precision", "bf16"),),
+        description=f"{_name} in bf16 autocast, for the algorithms whose bf16_check has passed: {_g.description}")
+del _name, _g
 
 
 @dataclass(frozen=True)
