@@ -185,6 +185,28 @@ def test_grids_share_their_common_runs(tmp_path):
     assert st.counts()["done"] == len(ab)
 
 
+def test_a_bf16_twin_grid_shares_the_check_runs_and_never_trains_where_fp32_is_made(tmp_path):
+    assert {"table1_bf16", "ablation_bf16", "rho_sweep_bf16"} <= set(sweep.GRIDS)
+    twins = sweep.expand("table1_bf16", "smoke", tmp_path, datasets="hopper-medium,hopper-expert",
+                         algos="td3_bc", seeds="0")
+    assert {r.config.precision for r in twins} == {"bf16"}
+    fp32 = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-medium,hopper-expert", algos="td3_bc", seeds="0")
+    assert [r.name for r in twins] == [r.name for r in fp32]
+    assert [r.config.replace(precision="fp32") for r in twins] == [r.config for r in fp32]
+    (check,) = sweep.expand("bf16_check", "smoke", tmp_path, datasets="hopper-medium", algos="td3_bc", seeds="0")
+    medium, expert = twins
+    _fake_finished(check.out, check.config)            # the side-by-side's bf16 run: the same run
+    assert sweep.same_run_elsewhere(medium.out, medium.config) == check.out
+    assert sweep.same_run_elsewhere(expert.out, expert.config) is None
+    _fake_finished(fp32[1].out, fp32[1].config)        # hopper-expert's fp32 run stands
+    assert sweep.same_run_elsewhere(expert.out, expert.config) == fp32[1].out
+    # ... in the twin grids only: the side-by-side trains its bf16 run beside the fp32 one
+    assert sweep.same_run_elsewhere(check.out.parent / fp32[1].name, expert.config) is None
+    report = sweep.run_sweep(twins, grid="table1_bf16", budget="smoke", log=lambda _: None)
+    assert report.elsewhere == {medium.name: str(check.out), expert.name: str(fp32[1].out)}
+    assert not medium.out.exists() and not expert.out.exists()
+
+
 def test_process_gone_sees_a_running_a_zombie_and_a_reaped_process():
     assert not sweep._process_gone(os.getpid())
     child = subprocess.Popen([sys.executable, "-c", "pass"])

@@ -185,7 +185,8 @@ GRIDS: dict[str, Grid] = {
 #: The study grids that have a bf16 twin, ``<grid>_bf16``: the same runs with ``precision = bf16``, in
 #: their own directories. An algorithm's runs go there only once ``bf16_check`` passes for it; the
 #: book reads them for such an algorithm where the fp32 run does not exist (``znsac.book.find_study_runs``).
-#: A bf16 twin of a run that ``bf16_check`` made already is that run (``same_run_elsewhere``).
+#: A bf16 twin of a run that ``bf16_check`` made already is that run, and one whose fp32 run is made is
+#: never trained (``same_run_elsewhere``).
 BF16_TWINS = ("table1", "ablation", "rho_sweep")
 for _name in BF16_TWINS:
     _g = GRIDS[_name]
@@ -193,6 +194,7 @@ for _name in BF16_TWINS:
         _g, name=f"{_name}_bf16", fixed=_g.fixed + (("precision", "bf16"),),
         description=f"{_name} in bf16 autocast, for the algorithms whose bf16_check has passed: {_g.description}")
 del _name, _g
+BF16_TWIN_GRIDS = frozenset(f"{n}_bf16" for n in BF16_TWINS)
 
 
 @dataclass(frozen=True)
@@ -537,18 +539,25 @@ def is_finished(run_dir: str | os.PathLike) -> bool:
 def same_run_elsewhere(run_dir: str | os.PathLike, config: Config | dict) -> Path | None:
     """A finished run of the same config in another grid of the same budget
     (``<results>/<other grid>/<budget>/<same name>``), or None. The grids share runs (the ablation's
-    TD3-BC at rho 2.5 is Table 1's TD3-BC): such a run is trained once and read from where it is."""
+    TD3-BC at rho 2.5 is Table 1's TD3-BC): such a run is trained once and read from where it is.
+
+    In a bf16 twin grid (``<grid>_bf16``, :data:`BF16_TWINS`) the finished fp32 run of the same config
+    counts too: where the fp32 run exists it stands (the book reads it, not a bf16 twin), so the
+    twin is never trained."""
     from znsac import results
 
     run_dir = Path(run_dir)
     want = results.run_identity(config.to_dict() if isinstance(config, Config) else config)
     budget, grid_root = run_dir.parent.name, run_dir.parent.parent
+    wants = [want]
+    if grid_root.name in BF16_TWIN_GRIDS and want.get("precision") == "bf16":
+        wants.append(want | {"precision": "fp32"})
     for other in sorted(grid_root.parent.glob(f"*/{budget}/{run_dir.name}")):
         if other.parent.parent == grid_root or not is_finished(other):
             continue
         with contextlib.suppress(OSError, ValueError, KeyError, ConfigError):
             stored = json.loads((other / results.CONFIG_FILE).read_text())["config"]
-            if results.run_identity(stored) == want:
+            if results.run_identity(stored) in wants:
                 return other
     return None
 
