@@ -679,6 +679,9 @@ def precision_decision(cmp: pd.DataFrame, algo: str) -> tuple[str, str]:
     outside = int((~mine["inside fp32 range"].astype(bool)).sum()) if not mine.empty else 0
     if outside:
         return "fails", f"{outside} of {len(mine)} rows outside the fp32 range: bf16 does not pass for {label}"
+    if mine.empty:
+        return "undecided", (f"not decided yet for {label}: no bf16 runs beside their fp32 twins yet, on any of "
+                             f"the grid's {len(wanted)} datasets")
     if len(have) < len(wanted):
         return "undecided", (f"not decided yet for {label}: the {len(mine)} rows with runs lie inside the fp32 "
                              f"range; {len(wanted) - len(have)} of the grid's {len(wanted)} datasets have no bf16 "
