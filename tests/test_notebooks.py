@@ -442,9 +442,10 @@ def test_precision_verdict_waits_for_every_dataset_of_the_grid_algorithm_by_algo
     assert f"{len(datasets) - 1} of the grid's {len(datasets)} datasets" in book.precision_verdict(first, "bcq")
     # One algorithm's row outside the range fails that algorithm only.
     td3_out = rows.assign(**{"inside fp32 range": ~(rows["algorithm"] == "TD3-BC") | (rows.index > 0)})
-    assert book.precision_verdict(td3_out, "td3_bc") == f"1 of {len(datasets)} rows outside the fp32 range: bf16 does not pass for TD3-BC"
+    assert book.precision_verdict(td3_out, "td3_bc") == (f"1 of {len(datasets)} rows outside the fp32 range: "
+                                                         "bf16 does not pass for TD3-BC")
     assert book.precision_verdict(td3_out, "bcq").startswith("every row inside the fp32 range")
-    assert book.precision_verdict(rows.iloc[:0], "znsac_bc") == ("not decided yet for ZNSAC-BC: no bf16 runs beside "
-                                                                 "their fp32 twins yet, on any of the grid's 3 datasets")
+    assert book.precision_verdict(rows.iloc[:0], "znsac_bc") == (
+        "not decided yet for ZNSAC-BC: no bf16 runs beside their fp32 twins yet, on any of the grid's 3 datasets")
     with pytest.raises(ConfigError, match="algo: 'iql' is not in the bf16_check grid"):
         book.precision_verdict(rows, "iql")
