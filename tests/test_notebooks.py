@@ -447,5 +447,6 @@ def test_precision_verdict_waits_for_every_dataset_of_the_grid_algorithm_by_algo
     assert book.precision_verdict(td3_out, "bcq").startswith("every row inside the fp32 range")
     assert book.precision_verdict(rows.iloc[:0], "znsac_bc") == (
         "not decided yet for ZNSAC-BC: no bf16 runs beside their fp32 twins yet, on any of the grid's 3 datasets")
-    with pytest.raises(ConfigError, match="algo: 'iql' is not in the bf16_check grid"):
-        book.precision_verdict(rows, "iql")
+    assert set(grid.algos) == set(book.offline_algos())
+    with pytest.raises(ConfigError, match="algo: 'sac' is not in the bf16_check grid"):
+        book.precision_verdict(rows, "sac")

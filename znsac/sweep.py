@@ -174,12 +174,11 @@ GRIDS: dict[str, Grid] = {
                         "breaks ZNSAC-BC? (not in the paper)",
                         algos=("sac_bc",), datasets=ABLATION_DATASETS, q_normalizations=("mean_abs", "zscore"),
                         rhos=ABLATION_RHOS, fixed=(("auto_alpha", False), ("alpha_init", FIXED_ALPHA))),
-    "bf16_check": Grid("bf16_check", "TD3-BC, SAC-BC, ZNSAC-BC and BCQ with bf16 autocast on the ablation's three "
-                       "datasets: the side-by-side with Table 1's fp32 runs (same seeds) that bf16 must pass, algorithm by "
+    "bf16_check": Grid("bf16_check", "every offline algorithm with bf16 autocast on the ablation's three datasets: "
+                       "the side-by-side with Table 1's fp32 runs (same seeds) that bf16 must pass, algorithm by "
                        "algorithm, before it is used for that algorithm's study numbers (BCQ, whose step is its "
                        "VAE decoder and critics on 10 samples of every next state, gains the most)",
-                       algos=("td3_bc", "sac_bc", "znsac_bc", "bcq"), datasets=ABLATION_DATASETS,
-                       fixed=(("precision", "bf16"),)),
+                       algos=offline_algos(), datasets=ABLATION_DATASETS, fixed=(("precision", "bf16"),)),
 }
 
 #: The study grids that have a bf16 twin, ``<grid>_bf16``: the same runs with ``precision = bf16``, in
