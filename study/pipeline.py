@@ -107,6 +107,8 @@ def _read_queue(path: Path) -> list[tuple[str, str, list[str]]]:
 
 
 def queue(path: Path, until: float | None = None) -> None:
+    from znsac.errors import ConfigError
+
     tried: set[tuple] = set()
     waiting_for: str | None = None
     if until is not None:
@@ -120,8 +122,14 @@ def queue(path: Path, until: float | None = None) -> None:
             key = (grid, patterns, tuple(algos))
             if key in tried:
                 continue
-            made, missing = _made_and_missing(grid, patterns)
-            if _runs_left(grid, made, algos):
+            try:
+                made, missing = _made_and_missing(grid, patterns)
+                left = _runs_left(grid, made, algos)
+            except ConfigError as e:  # a line this code cannot read (a typo, or a queue file newer than the code)
+                say(f"line '{grid} {patterns}{' ' + ','.join(algos) if algos else ''}' skipped: {e}")
+                tried.add(key)
+                continue
+            if left:
                 todo = (grid, made, algos, key)
                 break
             if missing:

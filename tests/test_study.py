@@ -73,6 +73,32 @@ def test_a_line_that_keeps_runs_left_is_not_retried_and_the_queue_ends(pipeline,
     assert calls == [("table1", ("hopper-medium",)), ("ablation", ("hopper-medium",))] and sleeps == []
 
 
+def test_a_line_the_code_cannot_read_is_skipped_with_its_reason_and_the_queue_goes_on(pipeline, monkeypatch,
+                                                                                       tmp_path):
+    from znsac.errors import ConfigError
+
+    q = tmp_path / "queue.txt"
+    q.write_text("bf16_check hopper-medium sac_bc\ntable1 hopper-medium a\n")
+    made = {"hopper-medium": True}
+    left = {("bf16_check", "hopper-medium"): 3, ("table1", "hopper-medium"): 3}
+    calls, sleeps = fake_study(pipeline, monkeypatch, made, left)
+    counted = pipeline._runs_left
+
+    def runs_left(grid, datasets, algos):  # a queue process older than the grid it reads
+        if grid == "bf16_check":
+            raise ConfigError("algos: sac_bc not in grid bf16_check (td3_bc, znsac_bc)")
+        return counted(grid, datasets, algos)
+
+    said = []
+    monkeypatch.setattr(pipeline, "_runs_left", runs_left)
+    monkeypatch.setattr(pipeline, "say", said.append)
+    pipeline.queue(q)
+    assert calls == [("table1", ("hopper-medium",))] and sleeps == []
+    skipped = [m for m in said if "skipped" in m]
+    assert skipped == ["line 'bf16_check hopper-medium sac_bc' skipped: algos: sac_bc not in grid bf16_check "
+                       "(td3_bc, znsac_bc)"]
+
+
 def test_the_file_is_read_again_after_every_sweep(pipeline, monkeypatch, tmp_path):
     q = tmp_path / "queue.txt"
     q.write_text("table1 hopper-medium a\n")
