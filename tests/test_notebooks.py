@@ -390,6 +390,17 @@ def test_study_reads_bf16_runs_only_of_algorithms_that_passed_and_only_where_fp3
         book.find_study_runs(tmp_path, variants, precision="fp16")
 
 
+def test_a_side_by_side_still_training_decides_nothing(tmp_path):
+    _bf16_side_by_side(tmp_path, "td3_bc")
+    shutil.rmtree(next((tmp_path / "bf16_check").glob("td3_bc__walker2d-medium-expert__*seed2*")))
+    cmp = book.precision_comparison(tmp_path)
+    assert sorted(cmp["bf16 seeds"]) == [2, 3, 3] and cmp["inside fp32 range"].all()
+    assert book.precision_decision(cmp, "td3_bc") == (
+        "undecided", "not decided yet for TD3-BC: the 2 rows with runs lie inside the fp32 range; 1 of the grid's "
+                     "3 datasets not compared yet (each of the 3 seeds needs its fp32 and its bf16 run)")
+    assert book.bf16_passed(tmp_path) == set()
+
+
 def test_a_bf16_row_outside_the_fp32_range_keeps_that_algorithm_in_fp32(tmp_path):
     _bf16_side_by_side(tmp_path, "td3_bc", bf16_scores=(50.0, 61.0, 50.0))
     fake_run(tmp_path / "table1_bf16", "td3_bc", "hopper-expert", 0, 1000, [90.0, 90.0], precision="bf16")

@@ -660,8 +660,9 @@ def precision_comparison(results_dir: str | os.PathLike = DEFAULT_RESULTS) -> pd
 def precision_decision(cmp: pd.DataFrame, algo: str) -> tuple[str, str]:
     """The bf16 side-by-side's decision for one algorithm (``algo``, a ``Config.algo`` of the
     ``bf16_check`` grid) from ``precision_comparison``: ``("passes" | "fails" | "undecided", text)``.
-    Only the grid's datasets count, and only rows with at least 2 fp32 seeds (a bf16 study run of
-    another dataset has no fp32 twin to be compared with). bf16 passes for the algorithm only when
+    Only the grid's datasets count, and only rows whose every seed of the reduced budget (3) has
+    both its fp32 and its bf16 run (a side-by-side still training decides nothing, and a bf16 study
+    run of another dataset has no fp32 twin to be compared with). bf16 passes for the algorithm only when
     each of the grid's datasets has its row and every one lies inside the fp32 range; one row outside
     fails it; otherwise it is undecided. Algorithm by algorithm, because bf16 is worth having where
     it is fast (BCQ) whatever it does to another algorithm."""
@@ -673,8 +674,9 @@ def precision_decision(cmp: pd.DataFrame, algo: str) -> tuple[str, str]:
     label = ALGO_LABELS.get(algo, algo)
     wanted = {canonical_dataset(d) for d in grid.datasets}
     mine = cmp[(cmp["algorithm"] == label) & cmp["dataset"].isin(wanted)] if not cmp.empty else cmp
-    if "fp32 seeds" in mine:  # a bf16 run whose fp32 twins are not made yet is not compared yet
-        mine = mine[mine["fp32 seeds"] >= 2]
+    seeds = len(sweep.BUDGETS["reduced"].seeds)
+    if "fp32 seeds" in mine:  # a row is compared once all the budget's seeds have both their runs
+        mine = mine[(mine["fp32 seeds"] >= seeds) & (mine["bf16 seeds"] >= seeds)]
     have = set(mine["dataset"]) if not mine.empty else set()
     outside = int((~mine["inside fp32 range"].astype(bool)).sum()) if not mine.empty else 0
     if outside:
@@ -684,8 +686,8 @@ def precision_decision(cmp: pd.DataFrame, algo: str) -> tuple[str, str]:
                              f"the grid's {len(wanted)} datasets")
     if len(have) < len(wanted):
         return "undecided", (f"not decided yet for {label}: the {len(mine)} rows with runs lie inside the fp32 "
-                             f"range; {len(wanted) - len(have)} of the grid's {len(wanted)} datasets have no bf16 "
-                             f"runs yet")
+                             f"range; {len(wanted) - len(have)} of the grid's {len(wanted)} datasets not compared yet "
+                             f"(each of the {seeds} seeds needs its fp32 and its bf16 run)")
     return "passes", f"every row inside the fp32 range: bf16 passes for {label} on these runs"
 
 
