@@ -377,9 +377,10 @@ def _identity_key(config: dict, *, drop: Sequence[str] = ()) -> str:
 
 def _study_precision(recs: list[results.RunRecord], results_dir) -> list[results.RunRecord]:
     """``find_study_runs``' ``"study"`` policy on records of one run each (see there)."""
-    fp32 = [r for r in recs if run_precision(r) == "fp32"]
-    have = {_identity_key(r.config, drop=("precision",)) for r in fp32}
-    bf16 = [r for r in recs if run_precision(r) == "bf16" and _identity_key(r.config, drop=("precision",)) not in have]
+    keyed = [(r, run_precision(r), _identity_key(r.config, drop=("precision",))) for r in recs]
+    fp32 = [r for r, p, _ in keyed if p == "fp32"]
+    have = {k for _, p, k in keyed if p == "fp32"}
+    bf16 = [r for r, p, k in keyed if p == "bf16" and k not in have]
     if not bf16:
         return fp32
     passed = bf16_passed(results_dir)
