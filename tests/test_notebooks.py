@@ -422,6 +422,16 @@ def test_study_progress_counts_bf16_twins_of_algorithms_that_passed(tmp_path):
         results.atomic_write_json(spec.out / results.DONE_FILE, {"status": "done", "steps": spec.config.steps})
     p = book.study_progress(tmp_path).set_index("grid", append=True)
     assert p["finished"].tolist()[:2] == [1, 0] and p["of them bf16"].tolist()[:2] == [1, 0]
+    # the runs left of a passed algorithm are costed at its bf16 speed, the others at theirs (fp32)
+    for precision, rate in (("fp32", 0.004), ("bf16", 0.001)):
+        grid = "table1" if precision == "fp32" else "bf16_check"
+        (run,) = (tmp_path / grid).glob("td3_bc__hopper-medium__*seed0__*")
+        (run / sweep.ATTEMPTS_FILE).write_text(json.dumps(
+            {"event": "end", "status": "done", "core_s_per_step": rate, "steps_trained": 100_000}) + "\n")
+    left = book.study_progress(tmp_path)["CPU-hours left (estimate)"].tolist()
+    per_run = {a: sweep.DEFAULT_CORE_S_PER_STEP[a] * 100_000 / 3600 for a in ("sac_bc", "znsac_bc")}
+    # 59 TD3-BC runs left (the side-by-side's fake runs lie outside the sweep's directories; one twin is made)
+    assert left[0] == pytest.approx(59 * 0.001 * 100_000 / 3600 + 60 * per_run["sac_bc"] + 60 * per_run["znsac_bc"])
 
 
 def test_study_pages_state_the_budget_beside_the_papers(tmp_path):

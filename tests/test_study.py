@@ -201,4 +201,4 @@ def test_the_committed_queue_names_only_real_grids_datasets_and_algorithms(pipel
         g = sweep.GRIDS[grid]
         for p in patterns.split(","):
             assert any(pipeline.fnmatch.fnmatch(n, p) for n in g.datasets), (grid, p)
-        assert set(algos) <= set(g.algos), (grid, algos)
+        assert set(algos) <= set(sweep.run_algos(g)), (grid, algos)

@@ -92,7 +92,7 @@ def test_narrowing_from_the_command_line(tmp_path, data_dir):
                         data_dir=data_dir, overrides={"hidden": 32})
     assert Path(r.config.dataset) == data_dir.resolve() / "znsac_walker2d_random-v5.hdf5"
     assert r.name == "sac_bc__walker2d-random__mean_abs__rho2.5__seed0" and r.config.hidden == 32
-    with pytest.raises(ConfigError, match="algos: iqn not in grid ablation"):
+    with pytest.raises(ConfigError, match=r"algos: iqn not in grid ablation \(td3_bc, sac_bc, znsac_bc\)"):
         sweep.expand("ablation", "smoke", tmp_path, algos="iqn")
     with pytest.raises(ConfigError, match="matches none"):
         sweep.expand("ablation", "smoke", tmp_path, datasets="hopper-exp*")
@@ -103,6 +103,31 @@ def test_narrowing_from_the_command_line(tmp_path, data_dir):
     with pytest.raises(ConfigError, match="seeds"):
         sweep.parse_seeds("0,x")
     assert sweep.parse_seeds("0-2,7") == (0, 1, 2, 7)
+
+
+def test_expand_algos_name_the_runs_so_one_normalisation_arm_can_be_picked(tmp_path):
+    """In a grid with both normalisations, ``znsac_bc`` is SAC-BC's z-score arm and ``sac_bc`` its
+    mean-abs arm (as the run directories name them): a queue line can send one arm to bf16."""
+    def arms(algos):
+        return {(r.config.algo, r.config.q_normalization)
+                for r in sweep.expand("rho_sweep", "smoke", tmp_path, datasets="hopper-medium", algos=algos)}
+    every = sweep.expand("rho_sweep", "smoke", tmp_path, datasets="hopper-medium")
+    assert arms(None) == {("sac_bc", "mean_abs"), ("znsac_bc", "zscore")}
+    assert arms("znsac_bc") == {("znsac_bc", "zscore")}
+    assert arms("sac_bc") == {("sac_bc", "mean_abs")}
+    picked = sweep.expand("rho_sweep", "smoke", tmp_path, datasets="hopper-medium", algos="znsac_bc,sac_bc")
+    assert [r.name for r in picked] == [r.name for r in every]  # grid order, whatever the order asked
+    z = sweep.expand("rho_sweep_bf16", "smoke", tmp_path, datasets="hopper-medium", algos="znsac_bc")
+    assert len(z) == len(every) // 2 and {r.config.precision for r in z} == {"bf16"}
+    # TD3-BC keeps its name with the z-score: the ablation's td3_bc is both of its arms
+    assert {r.config.q_normalization for r in sweep.expand("ablation", "smoke", tmp_path, algos="td3_bc")} == {
+        "mean_abs", "zscore"}
+    with pytest.raises(ConfigError, match="algos: iql not in grid rho_sweep"):
+        sweep.expand("rho_sweep", "smoke", tmp_path, algos="iql")
+    # the compute table by algorithm counts both arms, each under its runs' name
+    t = sweep.grid_table(budgets=("smoke",), by_algo=True, results=tmp_path)
+    rho = t[t.grid == "rho_sweep"].set_index("algo")["runs"]
+    assert rho.to_dict() == {"sac_bc": 30, "znsac_bc": 30}  # 3 datasets x 5 rhos x 2 smoke seeds, per arm
 
 
 def test_grouping_stacks_one_task_and_balances_workers(tmp_path):

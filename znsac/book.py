@@ -930,37 +930,36 @@ def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str
     """How far each part of the study is: per part, the runs it needs (``znsac.sweep.expand``), how
     many are finished (in their own directory or, shared, in another grid's; or as the bf16 twin of
     the grid ``<grid>_bf16`` for an algorithm whose bf16 side-by-side has passed, as the pages read
-    them), how many of those are bf16, and how many datasets have all their runs. Counts files only:
-    nothing is trained."""
+    them), how many of those are bf16, how many datasets have all their runs, and the CPU-hours the
+    runs left would take at the measured speeds (``sweep.core_s_per_step``; at bf16's where the grid
+    has a bf16 twin and the algorithm passed, as ``study/queue.txt`` then runs them). Counts files
+    only: nothing is trained."""
     from znsac import sweep
 
     root = repo_path(results_dir)
     rates = sweep.measured_rates(root) if root.exists() else {}
-    passed: set[str] | None = None
+    passed = bf16_passed(root) if root.exists() else set()
     rows = []
     for part, grid, algos in STUDY_PARTS:
         runs = sweep.expand(grid, budget, root, algos=algos)
         done = [r for r in runs if sweep.is_finished(r.out) or sweep.same_run_elsewhere(r.out, r.config)]
         finished = {r.name for r in done}
+        twins: dict[str, sweep.RunSpec] = {}
         in_bf16 = 0
         if f"{grid}_bf16" in sweep.GRIDS:  # a bf16 twin counts where the book reads it (find_study_runs)
             twins = {r.name: r for r in sweep.expand(f"{grid}_bf16", budget, root, algos=algos)
-                     if r.name not in finished}
-            twins = {n: r for n, r in twins.items()
-                     if sweep.is_finished(r.out) or sweep.same_run_elsewhere(r.out, r.config)}
-            if twins:
-                passed = bf16_passed(root) if passed is None else passed
-                twins = {n: r for n, r in twins.items()
-                         if canonical_algo(r.config.algo, r.config.q_normalization) in passed}
-                finished |= set(twins)
-                in_bf16 = len(twins)
+                     if canonical_algo(r.config.algo, r.config.q_normalization) in passed}
+            made = {n for n, r in twins.items() if n not in finished
+                    and (sweep.is_finished(r.out) or sweep.same_run_elsewhere(r.out, r.config))}
+            finished |= made
+            in_bf16 = len(made)
         per_ds: dict[str, list[bool]] = {}
         for r in runs:
             per_ds.setdefault(r.dataset, []).append(r.name in finished)
         rows.append({"part": part, "grid": grid, "runs": len(runs), "finished": len(finished),
                      "of them bf16": in_bf16,
                      "datasets complete": f"{sum(all(v) for v in per_ds.values())} of {len(per_ds)}",
-                     "CPU-hours left (estimate)": sum(sweep.core_s_per_step(r.config.to_dict(), rates)[0]
+                     "CPU-hours left (estimate)": sum(sweep.core_s_per_step(twins.get(r.name, r).config, rates)[0]
                                                       * r.config.steps for r in runs if r.name not in finished)
                      / 3600})
     return pd.DataFrame(rows)

@@ -294,7 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start only what should finish by TIME (ISO, UTC: 2026-12-16T16:50; or +170m, +2.5h), at "
                         "the measured speed of earlier runs; the rest is deferred (local backend)")
     p.add_argument("--datasets", help="comma-separated names or patterns (hopper-*, hopper-medium-v2)")
-    p.add_argument("--algos", help="comma-separated subset of the grid's algorithms")
+    p.add_argument("--algos", help="comma-separated subset of the grid's algorithms, named as its runs are "
+                   "(SAC-BC with the z-score is znsac_bc)")
     p.add_argument("--seeds", help="seeds, e.g. 0,1 or 0-4 (default: the budget's)")
     p.add_argument("--data-dir", help="read each dataset from its standard file name in this directory")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE",

@@ -256,6 +256,14 @@ def _narrow_datasets(grid: Grid, wanted: list[str] | None) -> tuple[str, ...]:
     return tuple(dict.fromkeys(out))
 
 
+def run_algos(grid: Grid) -> tuple[str, ...]:
+    """The algorithm names of ``grid``'s runs (``Config.algo``, as their directories give them), in
+    grid order: SAC-BC with the z-score is ``znsac_bc`` (``canonical_algo``), TD3-BC with it stays
+    ``td3_bc``. ``expand``'s ``algos`` picks from these."""
+    return tuple(dict.fromkeys(a if q is None else canonical_algo(a, q)
+                               for a in grid.algos for q in grid.q_normalizations))
+
+
 def expand(grid: str | Grid, budget: str | Budget, results: str | os.PathLike, *,
            datasets: str | Sequence[str] | None = None, algos: str | Sequence[str] | None = None,
            seeds: str | Sequence[int] | None = None, data_dir: str | os.PathLike | None = None,
@@ -267,7 +275,8 @@ def expand(grid: str | Grid, budget: str | Budget, results: str | os.PathLike, *
       results: the results root; runs go to ``<results>/<grid>/<budget>/<run_name>``.
       datasets: names (``hopper-medium``; a D4RL name such as ``hopper-medium-v2`` too) or glob
         patterns over the grid's datasets (``hopper-*``); comma-separated or a list.
-      algos: a subset of the grid's algorithms.
+      algos: a subset of the grid's algorithms, named as its runs are (:func:`run_algos`): in a grid
+        with both normalisations, ``znsac_bc`` is SAC-BC's z-score arm and ``sac_bc`` its mean-abs arm.
       seeds: ``"0-4"``, ``"0,1"`` or a list; default the budget's.
       data_dir: read dataset ``hopper-medium`` from ``<data_dir>/znsac_hopper_medium-v5.hdf5``
         (its standard file name) instead of the usual search directories.
@@ -291,11 +300,11 @@ def expand(grid: str | Grid, budget: str | Budget, results: str | os.PathLike, *
         raise ConfigError(f"overrides: {', '.join(clash)} are the grid's own axes; narrow the grid instead "
                           f"(--datasets, --algos, --seeds)")
     chosen_algos = _split_list(algos)
+    named = run_algos(g)
     if chosen_algos is not None:
-        unknown = [a for a in chosen_algos if a not in g.algos]
+        unknown = [a for a in chosen_algos if a not in named]
         if unknown:
-            raise ConfigError(f"algos: {', '.join(unknown)} not in grid {g.name} ({', '.join(g.algos)})")
-    algo_list = tuple(chosen_algos) if chosen_algos else g.algos
+            raise ConfigError(f"algos: {', '.join(unknown)} not in grid {g.name} ({', '.join(named)})")
     dataset_list = _narrow_datasets(g, _split_list(datasets))
     if seeds is None:
         seed_list = b.seeds
@@ -310,12 +319,14 @@ def expand(grid: str | Grid, budget: str | Budget, results: str | os.PathLike, *
     base = {**b.config_fields(), "threads": 1, **dict(g.fixed), **overrides}
 
     runs: list[RunSpec] = []
-    for algo in algo_list:
+    for algo in g.algos:
         for ds in dataset_list:
             source = ds
             if data_dir is not None:
                 source = str(Path(data_dir).expanduser().resolve() / parse_dataset_name(ds).filename)
             for q in g.q_normalizations:
+                if chosen_algos and (algo if q is None else canonical_algo(algo, q)) not in chosen_algos:
+                    continue
                 for rho in g.rhos:
                     for seed in seed_list:
                         axes: dict[str, Any] = {"algo": algo, "dataset": source, "seed": int(seed)}
@@ -445,7 +456,7 @@ def grid_table(budgets: Sequence[str] = tuple(BUDGETS), rates: dict[tuple, float
     for gname, g in GRIDS.items():
         for bname in budgets:
             runs = expand(gname, bname, results)
-            for algo in (g.algos if by_algo else (None,)):
+            for algo in (run_algos(g) if by_algo else (None,)):
                 mine = [r for r in runs if algo is None or r.config.algo == algo]
                 secs = sum(core_s_per_step(r.config, rates)[0] * r.config.steps for r in mine)
                 row = {"grid": gname, "budget": bname}
