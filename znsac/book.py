@@ -34,7 +34,7 @@ import numpy as np
 import pandas as pd
 
 from znsac import results, stats
-from znsac.config import BASELINES, Config, canonical_algo  # noqa: F401 -- canonical_algo is part of this module's API
+from znsac.config import BASELINES, Config, canonical_algo, offline_algos  # noqa: F401 -- part of this module's API
 from znsac.errors import ConfigError, DataError, RunError
 
 #: The repository root; relative paths given to this module are taken from here.
@@ -104,13 +104,6 @@ def default_normalization(algo: str) -> str:
 def algo_variant(algo: str) -> tuple[str, str]:
     """``(algo, its own normalization)``: the algorithm as the paper defines it."""
     return algo, default_normalization(algo)
-
-
-def offline_algos() -> list[str]:
-    """Every offline algorithm of the library (``znsac.config.ALGOS`` less online ``sac``)."""
-    from znsac.config import ALGOS as ALL
-
-    return [a for a in ALL if a != "sac"]
 
 
 def variant_label(algo: str, q_normalization: str) -> str:

@@ -12,6 +12,13 @@ from znsac.errors import ConfigError
 #: Offline algorithms of the study (the paper's method, its RL-BC relatives and its baselines IQL
 #: and BCQ), and ``sac``: plain online SAC, the behaviour-policy trainer.
 ALGOS = ("td3_bc", "sac_bc", "znsac_bc", "sac", "iql", "bcq")
+
+
+def offline_algos() -> tuple[str, ...]:
+    """Every offline algorithm of the library and the study (``ALGOS`` without online ``sac``)."""
+    return tuple(a for a in ALGOS if a != "sac")
+
+
 #: The paper's baselines that are not RL-BC methods: they have no rho, no Q normalisation and no
 #: BC weight, and update every network on every step.
 BASELINES = ("iql", "bcq")

@@ -61,7 +61,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
-from znsac.config import ALGOS, Config, canonical_algo
+from znsac.config import Config, canonical_algo, offline_algos
 from znsac.errors import ConfigError
 
 ATTEMPTS_FILE = "sweep_attempts.jsonl"
@@ -118,11 +118,6 @@ BUDGETS: dict[str, Budget] = {
                    checkpoint_every=_PAPER.checkpoint_every, log_every=_PAPER.log_every,
                    diagnostics_every=_PAPER.diagnostics_every),
 }
-
-
-def offline_algos() -> tuple[str, ...]:
-    """Every offline algorithm of the study (``ALGOS`` without online ``sac``)."""
-    return tuple(a for a in ALGOS if a != "sac")
 
 
 def _datasets(kinds: Sequence[str] | None = None) -> tuple[str, ...]:
