@@ -120,3 +120,17 @@ def test_verdict_text_says_why_nothing_was_decided():
     assert book.verdict_text(none) == "not decidable at this budget: no dataset with runs of both"
     rows = book.verdict_table([("c", c), ("lonely", lonely), ("none", none)]).set_index("claim")["won"]
     assert rows.to_dict() == {"c": "1 of 2", "lonely": "–", "none": "–"}  # lonely: its 1 dataset was never compared
+
+
+def test_range_rule_null_rate_meets_its_two_closed_forms_and_lies_between_them():
+    # one new seed: its rank among n_ref + 1 draws is uniform, inside with probability (n - 1)/(n + 1)
+    assert stats.range_rule_null_rate(3, 1, sims=400_000) == pytest.approx(2 / 4, abs=0.003)
+    assert stats.range_rule_null_rate(5, 1, sims=400_000) == pytest.approx(4 / 6, abs=0.003)
+    # many new seeds: their mean is the centre, outside only if all 3 reference seeds lie on one side
+    assert stats.range_rule_null_rate(3, 400, sims=100_000) == pytest.approx(1 - 2 ** -2, abs=0.01)
+    # the study's 3 against 3 lies strictly between
+    mid = stats.range_rule_null_rate(3, 3)
+    assert 0.5 + 0.05 < mid < 0.75 - 0.02
+    assert stats.range_rule_null_rate(3, 3) == mid  # fixed seed: the book prints the same number
+    with pytest.raises(ConfigError, match="n_ref >= 2"):
+        stats.range_rule_null_rate(1, 3)

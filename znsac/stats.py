@@ -202,3 +202,30 @@ def compare(per_run: pd.DataFrame, a: str, b: str, *, by: str = "variant", task:
     min_seeds = min(len(v) for v in cells.values())
     return Comparison(a, b, t_main, t_vs, effect, low, high, wins, min_seeds,
                       verdict(low, high, min_seeds >= MIN_SEEDS), per_task)
+
+
+def range_rule_null_rate(n_ref: int = 3, n_new: int = 3, sims: int = 200_000, seed: int = 0) -> float:
+    """How often the bf16 side-by-side's rule keeps a dataset inside when there is no effect at all.
+
+    The rule (``book.precision_decision``): the mean of ``n_new`` bf16 seeds lies inside
+    ``[min, max]`` of ``n_ref`` fp32 seeds. Here both precisions draw their scores from one normal
+    distribution (the rule is scale- and location-free, so a standard normal covers every one), and
+    the rate is estimated from ``sims`` simulated side-by-sides with a fixed ``seed``. Its limits, for
+    any continuous symmetric distribution: ``(n_ref - 1) / (n_ref + 1)`` for one new seed (the rank of
+    a new draw among ``n_ref + 1`` is uniform), and ``1 - 2 ** (1 - n_ref)`` as ``n_new`` grows (the
+    new mean tends to the centre, inside unless every reference seed falls on one side of it).
+    An algorithm passes only if all of the grid's datasets are inside: ``rate ** datasets`` when
+    they are independent.
+
+    Args:
+      n_ref, n_new: seeds per precision (the reduced budget's 3 each).
+      sims: simulated side-by-sides.
+    Returns:
+      The fraction of them in which the rule says "inside".
+    """
+    if n_ref < 2 or n_new < 1 or sims < 1:
+        raise ConfigError(f"range_rule_null_rate: needs n_ref >= 2, n_new >= 1, sims >= 1; got {n_ref}, {n_new}, {sims}")
+    rng = np.random.default_rng(seed)
+    ref = rng.standard_normal((sims, n_ref))
+    new = rng.standard_normal((sims, n_new)).mean(axis=1)
+    return float(np.mean((new >= ref.min(axis=1)) & (new <= ref.max(axis=1))))
