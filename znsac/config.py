@@ -12,13 +12,6 @@ from znsac.errors import ConfigError
 #: Offline algorithms of the study (the paper's method, its RL-BC relatives and its baselines IQL
 #: and BCQ), and ``sac``: plain online SAC, the behaviour-policy trainer.
 ALGOS = ("td3_bc", "sac_bc", "znsac_bc", "sac", "iql", "bcq")
-
-
-def offline_algos() -> tuple[str, ...]:
-    """Every offline algorithm of the library and the study (``ALGOS`` without online ``sac``)."""
-    return tuple(a for a in ALGOS if a != "sac")
-
-
 #: The paper's baselines that are not RL-BC methods: they have no rho, no Q normalisation and no
 #: BC weight, and update every network on every step.
 BASELINES = ("iql", "bcq")
@@ -31,6 +24,12 @@ ACTOR_SCHEDULES = ("constant", "cosine")
 #: Reward preprocessing: none, or IQL's locomotion scaling by 1000 / (max - min trajectory return).
 REWARD_NORMALIZATIONS = ("none", "return_range")
 AUTO = "auto"
+
+
+def offline_algos() -> tuple[str, ...]:
+    """Every offline algorithm of the library and the study (``ALGOS`` without online ``sac``)."""
+    return tuple(a for a in ALGOS if a != "sac")
+
 
 # Per-algorithm values of the fields whose default is "auto". TD3-BC: the original code
 # (sfujim/TD3_BC). SAC-BC and ZNSAC-BC: the paper where it speaks, standard SAC where it is
