@@ -251,12 +251,16 @@ def _narrow_datasets(grid: Grid, wanted: list[str] | None) -> tuple[str, ...]:
     return tuple(dict.fromkeys(out))
 
 
+def _run_algo(algo: str, q_normalization: str | None) -> str:
+    """The ``Config.algo`` of a grid's run of ``algo`` with ``q_normalization`` (``None``: the algorithm's own)."""
+    return algo if q_normalization is None else canonical_algo(algo, q_normalization)
+
+
 def run_algos(grid: Grid) -> tuple[str, ...]:
     """The algorithm names of ``grid``'s runs (``Config.algo``, as their directories give them), in
     grid order: SAC-BC with the z-score is ``znsac_bc`` (``canonical_algo``), TD3-BC with it stays
     ``td3_bc``. ``expand``'s ``algos`` picks from these."""
-    return tuple(dict.fromkeys(a if q is None else canonical_algo(a, q)
-                               for a in grid.algos for q in grid.q_normalizations))
+    return tuple(dict.fromkeys(_run_algo(a, q) for a in grid.algos for q in grid.q_normalizations))
 
 
 def expand(grid: str | Grid, budget: str | Budget, results: str | os.PathLike, *,
@@ -320,14 +324,14 @@ def expand(grid: str | Grid, budget: str | Budget, results: str | os.PathLike, *
             if data_dir is not None:
                 source = str(Path(data_dir).expanduser().resolve() / parse_dataset_name(ds).filename)
             for q in g.q_normalizations:
-                if chosen_algos and (algo if q is None else canonical_algo(algo, q)) not in chosen_algos:
+                if chosen_algos and _run_algo(algo, q) not in chosen_algos:
                     continue
                 for rho in g.rhos:
                     for seed in seed_list:
-                        axes: dict[str, Any] = {"algo": algo, "dataset": source, "seed": int(seed)}
-                        if q is not None:  # SAC-BC with the z-score is ZNSAC-BC: one name in every grid
+                        # SAC-BC with the z-score is ZNSAC-BC: one name in every grid
+                        axes: dict[str, Any] = {"algo": _run_algo(algo, q), "dataset": source, "seed": int(seed)}
+                        if q is not None:
                             axes["q_normalization"] = q
-                            axes["algo"] = canonical_algo(algo, q)
                         if rho is not None:
                             axes["rho"] = float(rho)
                         cfg = Config(**{**base, **axes})
