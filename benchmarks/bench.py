@@ -65,6 +65,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from benchmarks.baseline import make_baseline, step_flops, step_matmuls  # noqa: E402
+from znsac.train import cpu_model, native_bf16  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 ALGOS = ("td3_bc", "sac_bc", "znsac_bc")
@@ -85,23 +86,6 @@ def load() -> list[float]:
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def _has_amx() -> bool:
-    try:
-        return "amx_bf16" in Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
 
 
 def quartiles(xs: list[float]) -> tuple[float, float, float]:
@@ -759,7 +743,7 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     sections = set(args.sections.split(","))
     t0 = time.perf_counter()
-    report: dict = {"env": {"cpu": _cpu_model(), "amx": _has_amx(), "cores": os.cpu_count(), "torch": torch.__version__,
+    report: dict = {"env": {"cpu": cpu_model(), "native_bf16": native_bf16("cpu"), "cores": os.cpu_count(), "torch": torch.__version__,
                             "threads": args.threads, "cuda": torch.cuda.is_available(), "load_start": load(),
                             "python": platform.python_version(), "argv": sys.argv[1:] if argv is None else list(argv)},
                     "targets_def": TARGETS}

@@ -19,7 +19,9 @@ for a dataset, the queue polls every ``POLL_S`` seconds; it ends when no line ha
 ends with runs of its line still unfinished (a failed run) is not tried again by the same queue process.
 With ``ZNSAC_UNTIL`` set (``+170m`` or an ISO time, UTC: ``znsac.sweep.parse_until``, read once at the
 start) every sweep gets ``--until``: it starts only the stacks expected to finish by then and defers the
-rest, and the queue ends when that time has passed or no line has a run that fits.
+rest, and the queue ends when that time has passed or no line has a run that fits. On a CPU without native
+bf16 (``znsac.train.native_bf16``: bf16 is emulated there, slower than fp32) a bf16 twin line runs its fp32
+grid and a ``bf16_check`` line is skipped (``grid_here``).
 """
 
 from __future__ import annotations
@@ -106,9 +108,27 @@ def _read_queue(path: Path) -> list[tuple[str, str, list[str]]]:
     return lines
 
 
+def grid_here(grid: str, native_bf16: bool) -> str | None:
+    """The grid a queue line runs on this machine: on a CPU without native bf16 (``train.native_bf16``)
+    a bf16 twin grid (``table1_bf16``) runs as its fp32 grid (the same runs, which the book reads
+    first), and ``bf16_check`` is not run (None): its bf16 runs would be emulated, slower than fp32."""
+    from znsac import sweep
+
+    if native_bf16:
+        return grid
+    if grid in sweep.BF16_TWIN_GRIDS:
+        return grid.removesuffix("_bf16")
+    return None if grid == "bf16_check" else grid
+
+
 def queue(path: Path, until: float | None = None) -> None:
+    from znsac import train
     from znsac.errors import ConfigError
 
+    native = train.native_bf16("cpu")
+    if not native:
+        say(f"queue: this CPU ({train.cpu_model()}) has no native bf16 ({' or '.join(train.NATIVE_BF16_CPU_FLAGS)}): "
+            "bf16 twin grids run as their fp32 grids, bf16_check lines are skipped")
     tried: set[tuple] = set()
     waiting_for: str | None = None
     if until is not None:
@@ -118,9 +138,10 @@ def queue(path: Path, until: float | None = None) -> None:
             say("queue stopped: past ZNSAC_UNTIL")
             return
         todo, waiting = None, []
-        for grid, patterns, algos in _read_queue(path):
-            key = (grid, patterns, tuple(algos))
-            if key in tried:
+        for line_grid, patterns, algos in _read_queue(path):
+            key = (line_grid, patterns, tuple(algos))
+            grid = grid_here(line_grid, native)
+            if key in tried or grid is None:
                 continue
             try:
                 made, missing = _made_and_missing(grid, patterns)

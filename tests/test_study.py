@@ -5,6 +5,8 @@ from pathlib import Path
 
 import pytest
 
+from znsac import sweep, train
+
 REPO = Path(__file__).resolve().parents[1]
 SPEC = importlib.util.spec_from_file_location("study_pipeline", REPO / "study" / "pipeline.py")
 
@@ -14,6 +16,7 @@ def pipeline(monkeypatch):
     mod = importlib.util.module_from_spec(SPEC)
     SPEC.loader.exec_module(mod)
     monkeypatch.setattr(mod, "say", lambda msg: None)
+    monkeypatch.setattr(train, "native_bf16", lambda device="cpu", cpuinfo=None: True)  # whatever this CPU is
     return mod
 
 
@@ -60,6 +63,29 @@ def test_queue_runs_lines_in_order_on_made_datasets_and_waits_for_the_rest(pipel
     assert calls == [("table1", ("hopper-medium",)), ("table1", ("hopper-medium", "hopper-random")),
                      ("bf16_check", ("walker2d-medium",))]  # a line names all its made datasets; the sweep skips done runs
     assert len(sleeps) == 2
+
+
+def test_without_native_bf16_twin_lines_run_their_fp32_grid_and_bf16_check_lines_are_skipped(pipeline, monkeypatch,
+                                                                                             tmp_path):
+    """On a CPU that emulates bf16 (slower than fp32 there) the queue trains no bf16 run."""
+    q = tmp_path / "queue.txt"
+    q.write_text("bf16_check hopper-medium a\ntable1_bf16 hopper-medium b\nrho_sweep_bf16 hopper-medium b\n"
+                 "table1 hopper-random a\n")
+    made = {"hopper-medium": True, "hopper-random": True}
+    left = {("bf16_check", "hopper-medium"): 3, ("table1", "hopper-medium"): 3, ("rho_sweep", "hopper-medium"): 5,
+            ("table1", "hopper-random"): 3}
+    calls, sleeps = fake_study(pipeline, monkeypatch, made, left)
+    monkeypatch.setattr(train, "native_bf16", lambda device="cpu", cpuinfo=None: False)
+    said = []
+    monkeypatch.setattr(pipeline, "say", said.append)
+    pipeline.queue(q)
+    assert calls == [("table1", ("hopper-medium",)), ("rho_sweep", ("hopper-medium",)), ("table1", ("hopper-random",))]
+    assert left[("bf16_check", "hopper-medium")] == 3 and sleeps == []
+    assert "no native bf16" in said[0] and said[-1] == "queue done: no line has runs left"
+    # with native bf16 every grid is its own
+    assert [pipeline.grid_here(g, True) for g in ("bf16_check", "table1_bf16", "table1")] == [
+        "bf16_check", "table1_bf16", "table1"]
+    assert [pipeline.grid_here(g, False) for g in sorted(sweep.BF16_TWIN_GRIDS)] == sorted(sweep.BF16_TWINS)
 
 
 def test_a_line_that_keeps_runs_left_is_not_retried_and_the_queue_ends(pipeline, monkeypatch, tmp_path):

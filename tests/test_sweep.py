@@ -17,6 +17,7 @@ from znsac import results, sweep
 from znsac.cli import main
 from znsac.config import Config
 from znsac.errors import ConfigError
+from znsac.train import cpu_model
 
 #: The smoke grid of the tests: 2 datasets x 2 algorithms x 2 seeds, small networks.
 SMOKE = ["table1", "--budget", "smoke", "--datasets", "hopper-random,walker2d-random", "--algos", "td3_bc,sac_bc",
@@ -284,6 +285,31 @@ def test_compute_left_uses_the_measured_speed_of_long_attempts(tmp_path):
     assert st.rate_source == "measured" and st.cpu_hours_left == pytest.approx(0.02 * 100_000 / 3600)
 
 
+def test_measured_rates_for_one_cpu_take_its_own_and_scale_the_others_by_its_ratio(tmp_path):
+    """A deadline on a slower machine must not be estimated at a faster machine's speed."""
+    runs = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium", algos="sac_bc,td3_bc,bcq",
+                        seeds="0-1")
+    attempts = {  # algo -> [(cpu of the end line, or None for a line older than the field, rate)]
+        "sac_bc": [(None, 0.010), ("slow", 0.020)],  # measured on both: slow is 2x
+        "td3_bc": [("fast", 0.008), (None, 0.012)],  # measured elsewhere only (median 0.010)
+        "bcq": [("slow", 0.070)],                    # measured here only
+    }
+    for algo, rows in attempts.items():
+        mine = [r for r in runs if r.config.algo == algo]
+        for run, (cpu, rate) in zip(mine, rows):
+            run.out.mkdir(parents=True)
+            results.atomic_write_json(run.out / results.CONFIG_FILE, {"config": run.config.to_dict()})
+            line = {"event": "end", "status": "done", "steps_trained": 100_000, "core_s_per_step": rate}
+            sweep._append_attempt(run.out, line if cpu is None else {**line, "cpu": cpu})
+    by_algo = lambda rates: {k[0]: v for k, v in rates.items()}  # noqa: E731
+    assert by_algo(sweep.measured_rates(tmp_path)) == pytest.approx({"sac_bc": 0.015, "td3_bc": 0.010, "bcq": 0.070})
+    assert by_algo(sweep.measured_rates(tmp_path, cpu="slow")) == pytest.approx(
+        {"sac_bc": 0.020, "td3_bc": 0.020, "bcq": 0.070})  # td3_bc's 0.010 elsewhere, times 2
+    # a CPU with no attempt of its own: no ratio to scale by, every attempt counts
+    assert by_algo(sweep.measured_rates(tmp_path, cpu="new")) == pytest.approx(
+        {"sac_bc": 0.015, "td3_bc": 0.010, "bcq": 0.070})
+
+
 # --------------------------------------------------------------------------- a deadline
 
 
@@ -398,6 +424,7 @@ def check_complete_once(root: Path) -> dict[str, list[dict]]:
         froms = [a["from_step"] for a in starts]
         assert froms == sorted(froms) and all(f < budget.steps for f in froms)
         assert ends[0]["steps_trained"] == budget.steps - froms[-1]
+        assert ends[0]["cpu"] == cpu_model()  # the machine its speed was measured on
         logs[d.name] = attempts
     return logs
 

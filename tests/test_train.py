@@ -13,10 +13,11 @@ import pandas as pd
 import pytest
 import torch
 
+import znsac.train as trainer
 from znsac import results
 from znsac.cli import main
 from znsac.config import Config
-from znsac.errors import ConfigError, RunError
+from znsac.errors import ConfigError, DataError, RunError
 from znsac.train import run_name, train, train_many
 
 SMALL = dict(steps=600, eval_every=300, eval_episodes=2, log_every=100, diagnostics_every=300,
@@ -170,3 +171,25 @@ def test_record_from_before_a_new_field_is_the_same_run():
     old = {k: v for k, v in now.items() if k not in ("expectile", "vae_lr")}  # written before these existed
     assert same_run(old, now)
     assert not same_run({**old, "rho": 1.0}, now)
+
+
+CPUINFO = """processor\t: 0
+model name\t: Intel(R) Xeon(R) Processor @ 2.00GHz
+flags\t\t: fpu sse2 avx2 fma avx512f avx512bw avx512vl{extra} arch_capabilities
+"""
+
+
+def test_native_bf16_reads_the_cpu_flags_and_the_model_name():
+    assert not trainer.native_bf16("cpu", CPUINFO.format(extra=""))
+    assert trainer.native_bf16("cpu", CPUINFO.format(extra=" avx512_bf16"))
+    assert trainer.native_bf16("cpu", CPUINFO.format(extra=" amx_tile amx_bf16 amx_int8"))
+    assert not trainer.native_bf16("cpu", CPUINFO.format(extra=" avx512_bf16x"))  # whole flags only
+    assert not trainer.native_bf16("cpu", "")  # nothing to read: not native
+    assert trainer.cpu_model(CPUINFO.format(extra="")) == "Intel(R) Xeon(R) Processor @ 2.00GHz"
+    assert trainer.cpu_model("") == "unknown"
+
+
+def test_a_bf16_run_on_a_cpu_without_native_bf16_warns_that_it_is_slower(monkeypatch, tmp_path):
+    monkeypatch.setattr(trainer, "native_bf16", lambda device="cpu", cpuinfo=None: False)
+    with pytest.raises(DataError), pytest.warns(UserWarning, match="bf16 is emulated on this device"):
+        train_many([Config(algo="td3_bc", precision="bf16", dataset=str(tmp_path / "missing.hdf5"))], [tmp_path / "run"])

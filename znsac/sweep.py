@@ -402,16 +402,23 @@ def _rate_key(config: dict) -> tuple:
     return (config["algo"], config["hidden"], config["depth"], config["batch_size"], config.get("precision", "fp32"))
 
 
-def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike]) -> dict[tuple, float]:
+def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
+                   cpu: str | None = None) -> dict[tuple, float]:
     """Median core-seconds per run-step of the finished attempts under ``roots``, by (algo, hidden,
     depth, batch size, precision), from the attempt logs' ``end`` lines: the wall-clock time of the
     attempt's process over the run-steps it trained (each process has one core). Attempts of fewer
-    than ``MIN_MEASURED_STEPS`` steps are left out."""
+    than ``MIN_MEASURED_STEPS`` steps are left out.
+
+    With ``cpu`` (a model name, ``train.cpu_model()``), the rates are this CPU's: a key measured on it
+    (an end line's ``cpu``; older lines have none) takes the median of those attempts alone; a key
+    measured only on other CPUs takes theirs times the median ratio, this CPU to the others, over the
+    keys measured on both (1 where no key is)."""
     import statistics
 
     if isinstance(roots, (str, os.PathLike)):
         roots = [roots]
-    by_key: dict[tuple, list[float]] = {}
+    here: dict[tuple, list[float]] = {}
+    elsewhere: dict[tuple, list[float]] = {}
     for root in roots:
         root = Path(root)
         if not root.exists():
@@ -428,8 +435,14 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike]) -> di
                 rate = rec.get("core_s_per_step")
                 long_enough = rec.get("steps_trained", 0) >= MIN_MEASURED_STEPS
                 if rec.get("event") == "end" and rec.get("status") == "done" and rate and long_enough:
-                    by_key.setdefault(_rate_key(config), []).append(float(rate))
-    return {k: statistics.median(v) for k, v in by_key.items()}
+                    mine = cpu is None or rec.get("cpu") == cpu
+                    (here if mine else elsewhere).setdefault(_rate_key(config), []).append(float(rate))
+    med = statistics.median
+    ratios = [med(here[k]) / med(v) for k, v in elsewhere.items() if k in here]
+    factor = med(ratios) if ratios else 1.0
+    out = {k: med(v) * factor for k, v in elsewhere.items()}
+    out.update({k: med(v) for k, v in here.items()})
+    return out
 
 
 def core_s_per_step(config: Config | dict, rates: dict[tuple, float] | None = None) -> tuple[float, str]:
@@ -650,7 +663,7 @@ def run_group(payload: dict) -> list[dict]:
     run's failure: returns one outcome per run (``name``, ``status``: done, diverged, skipped (done
     before), busy (another process holds it), failed; ``error``)."""
     from znsac import results
-    from znsac.train import train_many
+    from znsac.train import cpu_model, train_many
 
     runs = payload["runs"]
     attempt = int(payload.get("attempt", 1))
@@ -700,7 +713,7 @@ def run_group(payload: dict) -> list[dict]:
         for r, rec in zip(todo, records):
             out = Path(r["out"])
             status = rec.status if rec.status in ("done", "diverged") else "failed"
-            end = {"event": "end", "id": attempt_id, "time": _now(), "status": status,
+            end = {"event": "end", "id": attempt_id, "time": _now(), "status": status, "cpu": cpu_model(),
                    "steps": int((rec.done or {}).get("steps", 0)), "from_step": from_steps[r["name"]],
                    "steps_trained": trained[r["name"]], "wall_s": round(wall, 3), "group_size": len(todo),
                    "core_s_per_step": rate, "cpu_s_per_step": cpu_rate, "score": rec.score}
@@ -1057,7 +1070,9 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
     engine = _LocalBackend(workers) if backend == "local" else _RayBackend(address, workers, log)
     if until is not None:
         if rates is None:
-            rates = measured_rates({r.out.parents[2] for r in todo})
+            from znsac.train import cpu_model
+
+            rates = measured_rates({r.out.parents[2] for r in todo}, cpu=cpu_model())
 
         def run_s(r: RunSpec) -> float:
             return core_s_per_step(r.config, rates)[0] * max(0, r.config.steps - starts[r.name])

@@ -15,6 +15,7 @@ directory, and its record equals the one a separate run would write.
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -49,6 +50,44 @@ def run_name(config: Config) -> str:
     """A directory name that identifies a run within a sweep."""
     rho = f"{config.rho:g}"
     return f"{config.algo}__{config.dataset.replace('/', '_')}__{config.q_normalization}__rho{rho}__seed{config.seed}"
+
+
+#: The CPU flags of native bf16 matmuls (Sapphire Rapids' AMX, Cooper Lake's AVX512-BF16). Without
+#: one, oneDNN emulates bf16 and a bf16 run is slower than fp32, not faster: on an AVX-512 Xeon
+#: without them ZNSAC-BC's stacked step (K = 3) took 145 ms in bf16 against 54 ms in fp32, BCQ's
+#: 226 against 71.
+NATIVE_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def _cpuinfo(cpuinfo: str | None) -> str:
+    if cpuinfo is not None:
+        return cpuinfo
+    try:
+        return Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+
+
+def cpu_model(cpuinfo: str | None = None) -> str:
+    """The CPU's model name (``/proc/cpuinfo``, or ``cpuinfo``'s text), "unknown" where none is given."""
+    for line in _cpuinfo(cpuinfo).splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return "unknown"
+
+
+def native_bf16(device: torch.device | str = "cpu", cpuinfo: str | None = None) -> bool:
+    """Whether ``device`` multiplies bf16 natively, so that ``precision = "bf16"`` is a speed-up there:
+    a CUDA device that supports bf16, or a CPU with one of :data:`NATIVE_BF16_CPU_FLAGS` among the
+    flags of ``/proc/cpuinfo`` (or of ``cpuinfo``'s text). False where the flags cannot be read."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    flags: set[str] = set()
+    for line in _cpuinfo(cpuinfo).splitlines():
+        if line.startswith("flags"):
+            flags.update(line.split(":", 1)[1].split())
+    return any(f in flags for f in NATIVE_BF16_CPU_FLAGS)
 
 
 def resolve_device(config: Config) -> torch.device:
@@ -351,6 +390,9 @@ def train_many(configs: Sequence[Config], outs: Sequence[str | Path], *, progres
     if cfg0.threads:
         torch.set_num_threads(cfg0.threads)
     device = resolve_device(cfg0)
+    if cfg0.precision == "bf16" and not native_bf16(device):
+        where = f"{cpu_model()}, without {' or '.join(NATIVE_BF16_CPU_FLAGS)}" if device.type == "cpu" else str(device)
+        warnings.warn(f"precision: bf16 is emulated on this device ({where}), and slower than fp32", stacklevel=2)
     runs = [_Run(c, Path(o)) for c, o in zip(configs, outs)]
     for r in runs:
         r.prepare()
