@@ -1,6 +1,7 @@
 """The study's long jobs, resumable: run it again after a stop and every step skips what is finished.
 
     python study/pipeline.py data TASK [TASK ...]   per task in turn: behaviour SAC, selection, datasets
+    python study/pipeline.py data --queue [FILE]    the datasets the queue's lines need, in its order
     python study/pipeline.py queue [FILE]           the sweeps of study/queue.txt, one after the other
 
 ``data``: ``znsac.generate.train_behaviour`` (1M env steps, hopper 300k; checkpoints every 10k env steps
@@ -9,6 +10,10 @@ under ``$ZNSAC_RUNS/behaviour/<task>-s0``, default /root/znsac_runs; first rebui
 when ``data/behaviour/<task>/behaviour.json`` exists (the policies are committed), then the task's datasets
 that the manifest lacks or that data/datasets does not hold (a fresh machine re-makes them from the
 committed policies).
+
+``data --queue``: only the datasets that the queue's lines have runs left on and this machine lacks, in the
+order the queue needs them (``data_for_queue``); start the queues beside it, and each line runs once its
+datasets are made.
 
 ``queue``: each line ``GRID DATASETS [ALGOS]`` is ``znsac sweep GRID --budget reduced --datasets DATASETS
 --algos ALGOS --workers 1 --results data/results``, run for those of its datasets that are made already
@@ -76,26 +81,73 @@ def data(tasks: list[str]) -> None:
         say(f"{task}: done")
 
 
-POLL_S = 600
+POLL_S = 120
+
+
+def _named(grid: str, pattern_list: str) -> list[str]:
+    """The grid's datasets that ``pattern_list`` (``hopper-*,walker2d-medium``) names, in the grid's order."""
+    from znsac import sweep
+
+    return [n for n in sweep.GRIDS[grid].datasets if any(fnmatch.fnmatch(n, p) for p in pattern_list.split(","))]
 
 
 def _made_and_missing(grid: str, pattern_list: str) -> tuple[list[str], list[str]]:
-    """The grid's datasets that ``pattern_list`` (``hopper-*,walker2d-medium``) names: (made, not made)."""
-    from znsac import sweep
-
-    wanted = [n for n in sweep.GRIDS[grid].datasets if any(fnmatch.fnmatch(n, p) for p in pattern_list.split(","))]
+    """The grid's datasets that ``pattern_list`` names: (made, not made)."""
+    wanted = _named(grid, pattern_list)
     missing = _not_made(wanted)
     return [n for n in wanted if n not in missing], missing
 
 
-def _runs_left(grid: str, datasets: list[str], algos: list[str]) -> int:
-    """How many of the line's runs are neither finished here nor finished in another grid of the budget."""
+def _left_by_dataset(grid: str, datasets: list[str], algos: list[str]) -> dict[str, int]:
+    """Per dataset, how many of the line's runs are neither finished here nor in another grid of the budget."""
     from znsac import sweep
 
+    left = dict.fromkeys(datasets, 0)
     if not datasets:
-        return 0
+        return left
     runs = sweep.expand(grid, "reduced", REPO / "data" / "results", datasets=datasets, algos=algos or None)
-    return sum(1 for r in runs if not sweep.is_finished(r.out) and sweep.same_run_elsewhere(r.out, r.config) is None)
+    for r in runs:
+        if not sweep.is_finished(r.out) and sweep.same_run_elsewhere(r.out, r.config) is None:
+            left[r.dataset] += 1
+    return left
+
+
+def _runs_left(grid: str, datasets: list[str], algos: list[str]) -> int:
+    """How many of the line's runs are neither finished here nor finished in another grid of the budget."""
+    return sum(_left_by_dataset(grid, datasets, algos).values())
+
+
+def queue_datasets(path: Path, native_bf16: bool) -> list[str]:
+    """The datasets (``hopper-medium``) that the lines of ``path`` have runs left on, in the order the
+    queue needs them: line by line, each line's in its grid's order (as ``grid_here`` runs the line)."""
+    out: list[str] = []
+    for line_grid, patterns, algos in _read_queue(path):
+        grid = grid_here(line_grid, native_bf16)
+        if grid is None:
+            continue
+        left = _left_by_dataset(grid, _named(grid, patterns), algos)
+        out += [d for d, n in left.items() if n and d not in out]
+    return out
+
+
+def data_for_queue(path: Path) -> None:
+    """Make the datasets that the queue's lines need and this machine lacks, in the queue's order
+    (``queue_datasets``): on a fresh machine the first sweeps can start within minutes, rather than after
+    all twenty datasets, and a dataset whose runs are all finished is not made. A task's medium and
+    expert rollouts are kept for its medium-expert (as ``generate.make_all`` does), then let go."""
+    from znsac import generate, train
+
+    names = queue_datasets(path, train.native_bf16("cpu"))
+    todo = _not_made(names)
+    say(f"the queue needs {len(names)} datasets; {len(todo)} to make: {', '.join(todo) or 'none'}")
+    caches: dict[str, dict] = {}
+    for i, name in enumerate(todo):
+        task = name.split("-", 1)[0]
+        say(f"making {name}")
+        generate.make_dataset(f"znsac-{name}-v5", progress=False, _cache=caches.setdefault(task, {}))
+        if not any(n.split("-", 1) in ([task, "medium"], [task, "expert"], [task, "medium-expert"]) for n in todo[i + 1:]):
+            caches.pop(task, None)  # no later dataset of this task reuses its rollouts
+    say("the queue's datasets are made")
 
 
 def _read_queue(path: Path) -> list[tuple[str, str, list[str]]]:
@@ -183,7 +235,9 @@ def queue(path: Path, until: float | None = None) -> None:
 if __name__ == "__main__":
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("MKL_NUM_THREADS", "1")
-    if len(sys.argv) >= 3 and sys.argv[1] == "data":
+    if len(sys.argv) in (3, 4) and sys.argv[1:3] == ["data", "--queue"]:
+        data_for_queue(Path(sys.argv[3]) if len(sys.argv) == 4 else REPO / "study" / "queue.txt")
+    elif len(sys.argv) >= 3 and sys.argv[1] == "data":
         data(sys.argv[2:])
     elif len(sys.argv) in (2, 3) and sys.argv[1] == "queue":
         from znsac.sweep import parse_until

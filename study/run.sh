@@ -7,6 +7,7 @@
 #   study/run.sh datasets TASK                make TASK's five datasets (data/datasets/, manifest)
 #   study/run.sh sweep GRID DATASETS [ALGOS]  a sweep at the reduced budget into data/results/
 #   study/run.sh pipeline TASK [TASK ...]     per task in turn: behaviour, select, datasets (study/pipeline.py)
+#   study/run.sh queue-data [FILE]            only the datasets the queue needs, in its order (a fresh machine)
 #   study/run.sh queue [FILE]                 the sweeps of study/queue.txt in its order, re-read after each sweep
 #                                             (ZNSAC_UNTIL=+170m: only the stacks that finish by then; pipeline.py)
 #   study/run.sh pack TASK                    the behaviour run's last checkpoint as a small pack in data/runpacks/
@@ -56,6 +57,9 @@ case "${1:-}" in
     shift
     nohup $PY study/pipeline.py data "$@" >> "$RUNS/logs/pipeline.log" 2>&1 &
     echo "pipeline $*: pid $!, log $RUNS/logs/pipeline.log" ;;
+  queue-data)
+    nohup $PY study/pipeline.py data --queue ${2:+"$2"} >> "$RUNS/logs/pipeline.log" 2>&1 &
+    echo "queue-data: pid $!, log $RUNS/logs/pipeline.log" ;;
   queue)
     nohup $PY study/pipeline.py queue ${2:+"$2"} >> "$RUNS/logs/queue.log" 2>&1 &
     echo "queue: pid $!, log $RUNS/logs/queue.log" ;;
@@ -76,5 +80,5 @@ case "${1:-}" in
     done
     .venv/bin/znsac sweep status --results data/results 2>/dev/null || true ;;
   *)
-    sed -n '2,14p' "$0"; exit 2 ;;
+    sed -n '2,15p' "$0"; exit 2 ;;
 esac

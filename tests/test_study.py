@@ -88,6 +88,37 @@ def test_without_native_bf16_twin_lines_run_their_fp32_grid_and_bf16_check_lines
     assert [pipeline.grid_here(g, False) for g in sorted(sweep.BF16_TWIN_GRIDS)] == sorted(sweep.BF16_TWINS)
 
 
+def test_the_data_job_makes_the_queues_datasets_in_its_order_and_none_without_runs_left(pipeline, monkeypatch,
+                                                                                          tmp_path):
+    q = tmp_path / "queue.txt"
+    q.write_text("table1 hopper-medium a\nbf16_check walker2d-medium-expert a\ntable1_bf16 hopper-* b\n"
+                 "table1 walker2d-medium-expert,hopper-expert a\n")
+    left = {("table1", "hopper-medium"): 1, ("bf16_check", "walker2d-medium-expert"): 3,
+            ("table1", "hopper-expert"): 2, ("table1", "hopper-random"): 3, ("table1_bf16", "hopper-random"): 3,
+            ("table1", "hopper-medium-expert"): 1, ("table1", "walker2d-medium-expert"): 0}
+
+    def left_by_dataset(grid, datasets, algos):
+        return {d: left.get((grid, d), 0) for d in datasets}
+
+    monkeypatch.setattr(pipeline, "_left_by_dataset", left_by_dataset)
+    # a line's datasets in its grid's order (table1's: random, medium, medium-replay, medium-expert, expert)
+    assert pipeline.queue_datasets(q, native_bf16=False) == ["hopper-medium", "hopper-random",
+                                                             "hopper-medium-expert", "hopper-expert"]
+    assert pipeline.queue_datasets(q, native_bf16=True) == ["hopper-medium", "walker2d-medium-expert",
+                                                            "hopper-random", "hopper-expert"]  # table1_bf16's own
+
+    from znsac import generate
+
+    made = []
+    monkeypatch.setattr(generate, "make_dataset", lambda name, progress, _cache: made.append((name, _cache)))
+    monkeypatch.setattr(pipeline, "_not_made", lambda names: [n for n in names if n != "hopper-random"])
+    monkeypatch.setattr(train, "native_bf16", lambda device="cpu", cpuinfo=None: False)
+    pipeline.data_for_queue(q)
+    assert [n for n, _ in made] == ["znsac-hopper-medium-v5", "znsac-hopper-medium-expert-v5",
+                                    "znsac-hopper-expert-v5"]  # hopper-random is made already
+    assert made[0][1] is made[1][1] is made[2][1]  # one task's rollouts, kept for its medium-expert
+
+
 def test_a_line_that_keeps_runs_left_is_not_retried_and_the_queue_ends(pipeline, monkeypatch, tmp_path):
     q = tmp_path / "queue.txt"
     q.write_text("table1 hopper-medium a\nablation hopper-medium\n")
