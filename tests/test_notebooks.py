@@ -240,6 +240,13 @@ def test_compute_table(tmp_path):
     assert source == "study"
     assert t["runs"].tolist() == [2] and t["steps"].tolist() == [2000]
     assert t["s per 1k steps"].tolist() == [pytest.approx(2.0)]
+    assert t["device"].tolist() == ["? (not recorded)"]
+    # a run whose sweep attempt recorded its CPU: its rate is not pooled with the other machine's
+    from znsac import sweep
+
+    sweep._append_attempt(recs[1].path, {"event": "end", "status": "done", "cpu": "Xeon @ 2.00GHz"})
+    t = book.compute_table(book.all_records(tmp_path)[1])
+    assert t["device"].tolist() == ["? (Xeon @ 2.00GHz)", "? (not recorded)"] and t["runs"].tolist() == [1, 1]
 
 
 def test_manifest_tables(tmp_path):

@@ -958,24 +958,35 @@ def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str
     return pd.DataFrame(rows)
 
 
+def run_cpu(rec: results.RunRecord) -> str:
+    """The CPU model that a run's last finished attempt ran on (its ``end`` line's ``cpu`` in the sweep's
+    attempt log), or "not recorded" (a run outside a sweep, or a line older than the field)."""
+    from znsac import sweep
+
+    ends = [a for a in sweep.read_attempts(rec.path) if a.get("event") == "end" and a.get("status") == "done"]
+    return ends[-1].get("cpu", "not recorded") if ends else "not recorded"
+
+
 def compute_table(records: Sequence[results.RunRecord]) -> pd.DataFrame:
-    """What the runs cost, per algorithm: runs, gradient steps, process time (training with its
-    evaluations, as each run's ``done.json`` records it, divided by the number of runs that shared
-    its process, ``stacked_runs``) and seconds per 1,000 steps, and the device."""
+    """What the runs cost, per algorithm, precision and machine: runs, gradient steps, process time
+    (training with its evaluations, as each run's ``done.json`` records it, divided by the number of
+    runs that shared its process, ``stacked_runs``) and seconds per 1,000 steps, and the device with
+    its CPU model (``run_cpu``): the same run costs about twice as much on one of the study's CPUs as
+    on another, so rates of different machines are not pooled."""
     rows = []
     for r in records:
         done = r.done or {}
         share = max(int(done.get("stacked_runs", 1)), 1)
         rows.append({"algo": r.config["algo"], "precision": run_precision(r),
                      "steps": int(done.get("steps", r.config["steps"])),
-                     "wall_s": float(done.get("wall_s", float("nan"))) / share, "device": r.meta.get("device", "?")})
+                     "wall_s": float(done.get("wall_s", float("nan"))) / share,
+                     "device": f"{r.meta.get('device', '?')} ({run_cpu(r)})"})
     df = pd.DataFrame(rows)
     columns = ["algorithm", "precision", "runs", "steps", "wall-clock hours", "s per 1k steps", "device"]
     if df.empty:
         return pd.DataFrame(columns=columns)
-    out = (df.groupby(["algo", "precision"]).agg(runs=("steps", "size"), steps=("steps", "sum"),
-                                                 wall_s=("wall_s", "sum"),
-                                                 device=("device", lambda d: ", ".join(sorted(set(d)))))
+    out = (df.groupby(["algo", "precision", "device"]).agg(runs=("steps", "size"), steps=("steps", "sum"),
+                                                           wall_s=("wall_s", "sum"))
            .reset_index())
     out["s per 1k steps"] = 1000 * out["wall_s"] / out["steps"]
     out["wall-clock hours"] = out["wall_s"] / 3600
