@@ -971,8 +971,8 @@ def compute_table(records: Sequence[results.RunRecord]) -> pd.DataFrame:
     """What the runs cost, per algorithm, precision and machine: runs, gradient steps, process time
     (training with its evaluations, as each run's ``done.json`` records it, divided by the number of
     runs that shared its process, ``stacked_runs``) and seconds per 1,000 steps, and the device with
-    its CPU model (``run_cpu``): the same run costs about twice as much on one of the study's CPUs as
-    on another, so rates of different machines are not pooled."""
+    its CPU model (``run_cpu``): the study's CPUs differ in speed, so rates of different machines are
+    not pooled."""
     rows = []
     for r in records:
         done = r.done or {}
