@@ -687,7 +687,7 @@ def run_group(payload: dict) -> list[dict]:
             return [outcomes[r["name"]] for r in runs]
         attempt_id = uuid.uuid4().hex[:12]
         from_steps = {r["name"]: checkpoint_step(r["out"]) for r in todo}
-        host, pid = socket.gethostname(), os.getpid()
+        host, pid, machine = socket.gethostname(), os.getpid(), cpu_model()
         for r in todo:
             _append_attempt(Path(r["out"]), {
                 "event": "start", "id": attempt_id, "attempt": attempt, "time": _now(), "host": host, "pid": pid,
@@ -713,7 +713,7 @@ def run_group(payload: dict) -> list[dict]:
         for r, rec in zip(todo, records):
             out = Path(r["out"])
             status = rec.status if rec.status in ("done", "diverged") else "failed"
-            end = {"event": "end", "id": attempt_id, "time": _now(), "status": status, "cpu": cpu_model(),
+            end = {"event": "end", "id": attempt_id, "time": _now(), "status": status, "cpu": machine,
                    "steps": int((rec.done or {}).get("steps", 0)), "from_step": from_steps[r["name"]],
                    "steps_trained": trained[r["name"]], "wall_s": round(wall, 3), "group_size": len(todo),
                    "core_s_per_step": rate, "cpu_s_per_step": cpu_rate, "score": rec.score}
