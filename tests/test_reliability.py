@@ -1,6 +1,7 @@
 """Reliability: the catalogue of bad inputs, kill-and-resume trials, failed writes, a fuzzed reader."""
 
 import errno
+import multiprocessing
 import os
 import random
 import signal
@@ -64,27 +65,41 @@ def _numbers(run: Path) -> list[pd.DataFrame]:
             for f in (results.EVALS_FILE, results.METRICS_FILE)]
 
 
+def _train_quietly(argv: list[str]) -> None:
+    """A forked child's body: the CLI's train, its output dropped, its exit status the CLI's."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    os.dup2(devnull, 2)
+    os._exit(main(argv))
+
+
 def test_sigkill_at_random_points_always_resumes_identically(hopper_random, tmp_path):
     """20 runs killed with SIGKILL at random moments (also mid-write), each rerun to the end,
-    every one bit-identical to the uninterrupted run."""
+    every one bit-identical to the uninterrupted run.
+
+    Each killed run is a forked child of this process, which has torch imported already: the kill
+    lands on a process of its own writing the run's files, as a killed ``znsac train`` would, without
+    paying torch's import (about 3 s on a loaded 2-core machine) twenty times.
+    (``test_train.py::test_resume_after_kill_is_identical`` kills the real command.)"""
     args = TINY + ["--dataset", str(hopper_random)]
     ref = tmp_path / "ref"
     assert main(["train", *args, "--out", str(ref)]) == 0
     expected = _numbers(ref)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    fork = multiprocessing.get_context("fork")
     rng = random.Random(0)
     killed_before_done = 0
     for trial in range(20):
         out = tmp_path / f"t{trial}"
-        cmd = [sys.executable, "-m", "znsac.cli", "train", *args, "--out", str(out)]
-        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = fork.Process(target=_train_quietly, args=(["train", *args, "--out", str(out)],))
+        proc.start()
         # wait until the run has started writing, then kill after a random extra delay
         deadline = time.time() + 60
-        while not (out / results.CONFIG_FILE).exists() and proc.poll() is None and time.time() < deadline:
+        while not (out / results.CONFIG_FILE).exists() and proc.is_alive() and time.time() < deadline:
             time.sleep(0.01)
         time.sleep(rng.uniform(0.0, 2.0))
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
+        proc.kill()
+        proc.join()
+        assert proc.exitcode in (0, -signal.SIGKILL), f"trial {trial}: the run failed (exit {proc.exitcode})"
         killed_before_done += not (out / results.DONE_FILE).exists()
         assert main(["train", *args, "--out", str(out)]) == 0
         for got, exp in zip(_numbers(out), expected):
