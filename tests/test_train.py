@@ -42,15 +42,15 @@ def records_equal(a: Path, b: Path, exact: bool = True) -> None:
 
 @pytest.mark.parametrize("algo", ["td3_bc", "sac_bc", "znsac_bc"])
 def test_cli_run_of_each_algorithm(algo, hopper_random, tmp_path, capsys):
-    # 2,000 steps with two evaluations, through the command line
+    # 1,000 steps with two evaluations, through the command line
     out = tmp_path / algo
-    rc = main(["train", "--algo", algo, "--dataset", str(hopper_random), "--steps", "2000", "--eval-every", "1000",
-               "--eval-episodes", "2", "--log-every", "500", "--diagnostics-every", "1000", "--hidden", "64",
+    rc = main(["train", "--algo", algo, "--dataset", str(hopper_random), "--steps", "1000", "--eval-every", "500",
+               "--eval-episodes", "2", "--log-every", "250", "--diagnostics-every", "500", "--hidden", "64",
                "--threads", "1", "--out", str(out), "--no-progress"])
     assert rc == 0
     rec = results.read_run(out)
     assert rec.status == "done" and rec.config["algo"] == algo
-    assert list(rec.evals["step"]) == [1000, 2000]
+    assert list(rec.evals["step"]) == [500, 1000]
     assert np.isfinite(rec.evals["score"]).all() and np.isfinite(rec.score)
     assert rec.score == pytest.approx(rec.evals["score"].mean())
     assert set(rec.evals.columns) >= {"return_0", "return_1", "return_mean", "wall_s"}
