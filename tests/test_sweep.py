@@ -305,9 +305,20 @@ def test_measured_rates_for_one_cpu_take_its_own_and_scale_the_others_by_its_rat
     assert by_algo(sweep.measured_rates(tmp_path)) == pytest.approx({"sac_bc": 0.015, "td3_bc": 0.010, "bcq": 0.070})
     assert by_algo(sweep.measured_rates(tmp_path, cpu="slow")) == pytest.approx(
         {"sac_bc": 0.020, "td3_bc": 0.020, "bcq": 0.070})  # td3_bc's 0.010 elsewhere, times 2
-    # a CPU with no attempt of its own: no ratio to scale by, every attempt counts
+    # a CPU with no attempt of its own: no ratio to scale by, so each key takes the slowest of the
+    # others' estimates, each CPU's made as above (the lines without a cpu count as one CPU):
+    # slow's {sac_bc 0.020, td3_bc 0.010 x 2, bcq 0.070} is the slowest in every key (None's gives
+    # 0.010 / 0.012 / 0.070, fast's 0.010 / 0.008 / 0.047)
     assert by_algo(sweep.measured_rates(tmp_path, cpu="new")) == pytest.approx(
-        {"sac_bc": 0.015, "td3_bc": 0.010, "bcq": 0.070})
+        {"sac_bc": 0.020, "td3_bc": 0.020, "bcq": 0.070})
+    # one attempt of its own is enough for a ratio: here bcq at 0.140 against slow's 0.070 (2x)
+    bcq_here = [r for r in runs if r.config.algo == "bcq"][1]
+    bcq_here.out.mkdir(parents=True)
+    results.atomic_write_json(bcq_here.out / results.CONFIG_FILE, {"config": bcq_here.config.to_dict()})
+    sweep._append_attempt(bcq_here.out, {"event": "end", "status": "done", "steps_trained": 100_000,
+                                         "core_s_per_step": 0.140, "cpu": "new"})
+    assert by_algo(sweep.measured_rates(tmp_path, cpu="new")) == pytest.approx(
+        {"sac_bc": 0.030, "td3_bc": 0.020, "bcq": 0.140})  # the pooled medians 0.015 and 0.010, times 2
 
 
 # --------------------------------------------------------------------------- a deadline

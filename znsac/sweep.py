@@ -410,15 +410,20 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
     than ``MIN_MEASURED_STEPS`` steps are left out.
 
     With ``cpu`` (a model name, ``train.cpu_model()``), the rates are this CPU's: a key measured on it
-    (an end line's ``cpu``; older lines have none) takes the median of those attempts alone; a key
-    measured only on other CPUs takes theirs times the median ratio, this CPU to the others, over the
-    keys measured on both (1 where no key is)."""
+    (an end line's ``cpu``; older lines have none, and count as one CPU) takes the median of those
+    attempts alone; a key measured only on other CPUs takes theirs times the median ratio, this CPU
+    to the others, over the keys measured on both.
+
+    A CPU with no such ratio (new to the records) gets, for each key, the slowest of the other CPUs'
+    estimates, each made the same way as if it were this one. A deadline's estimate on a machine of
+    unknown speed so errs long: a stack that ends after the session is lost, one that ends early only
+    leaves a core idle. Measured in session 10: the pooled median, 9.8 ms per SAC-BC run-step, put a
+    6-run stack on a new AMD EPYC at 2 hours; it ran at 26 ms, 4.4 hours."""
     import statistics
 
     if isinstance(roots, (str, os.PathLike)):
         roots = [roots]
-    here: dict[tuple, list[float]] = {}
-    elsewhere: dict[tuple, list[float]] = {}
+    by_cpu: dict[str | None, dict[tuple, list[float]]] = {}  # cpu -> key -> rates
     for root in roots:
         root = Path(root)
         if not root.exists():
@@ -435,14 +440,31 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
                 rate = rec.get("core_s_per_step")
                 long_enough = rec.get("steps_trained", 0) >= MIN_MEASURED_STEPS
                 if rec.get("event") == "end" and rec.get("status") == "done" and rate and long_enough:
-                    mine = cpu is None or rec.get("cpu") == cpu
-                    (here if mine else elsewhere).setdefault(_rate_key(config), []).append(float(rate))
+                    mine = rec.get("cpu") if cpu is not None else None  # without ``cpu``, one pool
+                    by_cpu.setdefault(mine, {}).setdefault(_rate_key(config), []).append(float(rate))
     med = statistics.median
-    ratios = [med(here[k]) / med(v) for k, v in elsewhere.items() if k in here]
-    factor = med(ratios) if ratios else 1.0
-    out = {k: med(v) * factor for k, v in elsewhere.items()}
-    out.update({k: med(v) for k, v in here.items()})
-    return out
+
+    def estimate(c) -> tuple[dict[tuple, float], bool]:
+        """CPU ``c``'s rates, and whether it had a ratio to scale the others' keys by."""
+        others: dict[tuple, list[float]] = {}
+        for other, rates in by_cpu.items():
+            if other != c:
+                for k, v in rates.items():
+                    others.setdefault(k, []).extend(v)
+        own = {k: med(v) for k, v in by_cpu.get(c, {}).items()}
+        ratios = [own[k] / med(v) for k, v in others.items() if k in own]
+        out = {k: med(v) * med(ratios) for k, v in others.items()} if ratios else {}
+        return {**out, **own}, bool(ratios)
+
+    if cpu is None:
+        return estimate(None)[0]
+    rates, scaled = estimate(cpu)
+    if not scaled:
+        for other in by_cpu.keys() - {cpu}:
+            for k, v in estimate(other)[0].items():
+                if k not in rates or (k not in by_cpu.get(cpu, {}) and v > rates[k]):
+                    rates[k] = v
+    return rates
 
 
 def core_s_per_step(config: Config | dict, rates: dict[tuple, float] | None = None) -> tuple[float, str]:
