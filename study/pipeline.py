@@ -3,6 +3,7 @@
     python study/pipeline.py data TASK [TASK ...]   per task in turn: behaviour SAC, selection, datasets
     python study/pipeline.py data --queue [FILE]    the datasets the queue's lines need, in its order
     python study/pipeline.py queue [FILE]           the sweeps of study/queue.txt, one after the other
+    python study/pipeline.py queue --data-first [FILE]   ``data --queue``, then ``queue``, in one process
 
 ``data``: ``znsac.generate.train_behaviour`` (1M env steps, hopper 300k; checkpoints every 10k env steps
 under ``$ZNSAC_RUNS/behaviour/<task>-s0``, default /root/znsac_runs; first rebuilt from
@@ -14,6 +15,12 @@ committed policies).
 ``data --queue``: only the datasets that the queue's lines have runs left on and this machine lacks, in the
 order the queue needs them (``data_for_queue``); start the queues beside it, and each line runs once its
 datasets are made.
+
+``queue --data-first``: on a fresh 2-core machine, one core's job: it makes the queue's datasets, then
+becomes a queue. Start a plain ``queue`` beside it (it waits for the first dataset, minutes), and there are
+never more jobs than cores. A data job beside two queues put three processes on two cores (session 10,
+an AMD EPYC): BCQ trained at 122 ms per step there against 60 ms beside one other process, and the
+data job itself slowed as much.
 
 ``queue``: each line ``GRID DATASETS [ALGOS]`` is ``znsac sweep GRID --budget reduced --datasets DATASETS
 --algos ALGOS --workers 1 --results data/results``, run for those of its datasets that are made already
@@ -130,11 +137,12 @@ def queue_datasets(path: Path, native_bf16: bool) -> list[str]:
     return out
 
 
-def data_for_queue(path: Path) -> None:
+def data_for_queue(path: Path, until: float | None = None) -> None:
     """Make the datasets that the queue's lines need and this machine lacks, in the queue's order
     (``queue_datasets``): on a fresh machine the first sweeps can start within minutes, rather than after
     all twenty datasets, and a dataset whose runs are all finished is not made. A task's medium and
-    expert rollouts are kept for its medium-expert (as ``generate.make_all`` does), then let go."""
+    expert rollouts are kept for its medium-expert (as ``generate.make_all`` does), then let go. With
+    ``until`` (epoch seconds) no dataset is begun after it: no run could use it before then."""
     from znsac import generate, train
 
     names = queue_datasets(path, train.native_bf16("cpu"))
@@ -142,6 +150,9 @@ def data_for_queue(path: Path) -> None:
     say(f"the queue needs {len(names)} datasets; {len(todo)} to make: {', '.join(todo) or 'none'}")
     caches: dict[str, dict] = {}
     for i, name in enumerate(todo):
+        if until is not None and time.time() >= until:
+            say(f"data stopped: past ZNSAC_UNTIL, {len(todo) - i} datasets not made")
+            return
         task = name.split("-", 1)[0]
         say(f"making {name}")
         generate.make_dataset(f"znsac-{name}-v5", progress=False, _cache=caches.setdefault(task, {}))
@@ -232,18 +243,27 @@ def queue(path: Path, until: float | None = None) -> None:
         waiting_for = None
 
 
-if __name__ == "__main__":
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    os.environ.setdefault("MKL_NUM_THREADS", "1")
-    if len(sys.argv) in (3, 4) and sys.argv[1:3] == ["data", "--queue"]:
-        data_for_queue(Path(sys.argv[3]) if len(sys.argv) == 4 else REPO / "study" / "queue.txt")
-    elif len(sys.argv) >= 3 and sys.argv[1] == "data":
-        data(sys.argv[2:])
-    elif len(sys.argv) in (2, 3) and sys.argv[1] == "queue":
+def main(argv: list[str]) -> None:
+    """The command line (the module docstring): ``argv`` without the program name."""
+    if len(argv) in (2, 3) and argv[:2] == ["data", "--queue"]:
+        data_for_queue(Path(argv[2]) if len(argv) == 3 else REPO / "study" / "queue.txt")
+    elif len(argv) >= 2 and argv[0] == "data":
+        data(argv[1:])
+    elif argv[:1] == ["queue"] and len([a for a in argv[1:] if a != "--data-first"]) <= 1:
         from znsac.sweep import parse_until
 
         until = os.environ.get("ZNSAC_UNTIL")
-        queue(Path(sys.argv[2]) if len(sys.argv) == 3 else REPO / "study" / "queue.txt",
-              until=parse_until(until) if until else None)
+        until = parse_until(until) if until else None
+        files = [a for a in argv[1:] if a != "--data-first"]
+        path = Path(files[0]) if files else REPO / "study" / "queue.txt"
+        if "--data-first" in argv[1:]:
+            data_for_queue(path, until=until)
+        queue(path, until=until)
     else:
         sys.exit(__doc__)
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
+    main(sys.argv[1:])

@@ -119,6 +119,47 @@ def test_the_data_job_makes_the_queues_datasets_in_its_order_and_none_without_ru
     assert made[0][1] is made[1][1] is made[2][1]  # one task's rollouts, kept for its medium-expert
 
 
+def test_the_data_job_begins_no_dataset_after_the_deadline(pipeline, monkeypatch, tmp_path):
+    from znsac import generate
+
+    clock = [1_000_000.0]
+    made = []
+
+    def make(name, progress, _cache):  # each dataset takes 40 minutes
+        made.append(name)
+        clock[0] += 2400
+
+    monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: ["hopper-medium", "hopper-random",
+                                                                          "walker2d-medium"])
+    monkeypatch.setattr(pipeline, "_not_made", lambda names: names)
+    monkeypatch.setattr(generate, "make_dataset", make)
+    monkeypatch.setattr(pipeline.time, "time", lambda: clock[0])
+    said = []
+    monkeypatch.setattr(pipeline, "say", said.append)
+    pipeline.data_for_queue(tmp_path / "queue.txt", until=clock[0] + 3600)
+    assert made == ["znsac-hopper-medium-v5", "znsac-hopper-random-v5"]  # the second began before the hour was up
+    assert said[-1] == "data stopped: past ZNSAC_UNTIL, 1 datasets not made"
+
+
+def test_queue_data_first_makes_the_datasets_then_runs_the_queue_in_one_process(pipeline, monkeypatch, tmp_path):
+    """The command line: ``queue --data-first [FILE]`` is the data job and then a queue, with one deadline."""
+    steps = []
+    monkeypatch.setattr(pipeline, "data_for_queue", lambda path, until=None: steps.append(("data", path, until)))
+    monkeypatch.setattr(pipeline, "queue", lambda path, until=None: steps.append(("queue", path, until)))
+    monkeypatch.setenv("ZNSAC_UNTIL", "2026-12-18T13:30")
+    q, until = tmp_path / "q.txt", sweep.parse_until("2026-12-18T13:30")
+    pipeline.main(["queue", "--data-first", str(q)])
+    assert steps == [("data", q, until), ("queue", q, until)]
+    steps.clear()
+    pipeline.main(["queue", str(q)])
+    assert steps == [("queue", q, until)]
+    steps.clear()
+    pipeline.main(["queue", "--data-first"])
+    assert [s[1] for s in steps] == [REPO / "study" / "queue.txt"] * 2
+    with pytest.raises(SystemExit):
+        pipeline.main(["queue", "a.txt", "b.txt"])
+
+
 def test_a_line_that_keeps_runs_left_is_not_retried_and_the_queue_ends(pipeline, monkeypatch, tmp_path):
     q = tmp_path / "queue.txt"
     q.write_text("table1 hopper-medium a\nablation hopper-medium\n")
