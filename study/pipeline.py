@@ -18,7 +18,8 @@ datasets are made.
 
 ``queue --data-first``: on a fresh 2-core machine, one core's job: it makes the queue's datasets, then
 becomes a queue. Start a plain ``queue`` beside it (it waits for the first dataset, minutes), and there are
-never more jobs than cores. A data job beside two queues put three processes on two cores (session 10,
+never more jobs than cores. With ``ZNSAC_UNTIL`` it makes only the datasets whose runs the session can
+train (``data_for_queue``), and later makes the next one whenever every line with runs left waits for one. A data job beside two queues put three processes on two cores (session 10,
 an AMD EPYC): BCQ trained at 122 ms per step there against 60 ms beside one other process, and the
 data job itself slowed as much.
 
@@ -137,28 +138,70 @@ def queue_datasets(path: Path, native_bf16: bool) -> list[str]:
     return out
 
 
-def data_for_queue(path: Path, until: float | None = None) -> None:
+def ready_core_s(path: Path, native_bf16: bool, rates: dict | None = None) -> float:
+    """Core-seconds of the runs left on the datasets made here, in the lines of ``path`` up to the first
+    line that waits for a dataset, that line's made ones included: the work the queue has before it
+    needs the next dataset. Each run once (a line's runs may be another's), at this CPU's measured speed
+    (``sweep.measured_rates``, else the defaults), from its checkpoint where it has one. Later lines'
+    ready runs do not count: they would put off the datasets of the lines the queue file puts first."""
+    from znsac import sweep, train
+
+    if rates is None:
+        rates = sweep.measured_rates(REPO / "data" / "results", cpu=train.cpu_model())
+    seen: dict[Path, float] = {}
+    for line_grid, patterns, algos in _read_queue(path):
+        grid = grid_here(line_grid, native_bf16)
+        if grid is None:
+            continue
+        made, missing = _made_and_missing(grid, patterns)
+        runs = sweep.expand(grid, "reduced", REPO / "data" / "results", datasets=made, algos=algos or None) if made else []
+        for r in runs:
+            if r.out in seen or sweep.is_finished(r.out) or sweep.same_run_elsewhere(r.out, r.config) is not None:
+                continue
+            seen[r.out] = sweep.core_s_per_step(r.config, rates)[0] * max(0, r.config.steps - sweep.checkpoint_step(r.out))
+        if missing and any(_left_by_dataset(grid, missing, algos).values()):
+            break
+    return sum(seen.values())
+
+
+def data_for_queue(path: Path, until: float | None = None, cores: int | None = None) -> bool:
     """Make the datasets that the queue's lines need and this machine lacks, in the queue's order
     (``queue_datasets``): on a fresh machine the first sweeps can start within minutes, rather than after
     all twenty datasets, and a dataset whose runs are all finished is not made. A task's medium and
-    expert rollouts are kept for its medium-expert (as ``generate.make_all`` does), then let go. With
-    ``until`` (epoch seconds) no dataset is begun after it: no run could use it before then."""
+    expert rollouts are kept for its medium-expert (as ``generate.make_all`` does), then let go.
+
+    With ``until`` (epoch seconds), only what the session can use: no dataset is begun once the runs
+    left on the datasets made (``ready_core_s``) would keep this machine's ``cores`` (default: those this
+    process may use) busy until then, or once ``until`` has passed. A fresh machine makes its datasets
+    again each session (about 36 min of a core for all twenty on the AMX machine, some 2 h on the AMD
+    EPYC of session 10), and a dataset made for runs that a later session trains is made again there.
+    Returns whether every dataset the queue needs is made."""
     from znsac import generate, train
 
-    names = queue_datasets(path, train.native_bf16("cpu"))
+    native = train.native_bf16("cpu")
+    names = queue_datasets(path, native)
     todo = _not_made(names)
     say(f"the queue needs {len(names)} datasets; {len(todo)} to make: {', '.join(todo) or 'none'}")
+    cores = cores or len(os.sched_getaffinity(0))
     caches: dict[str, dict] = {}
     for i, name in enumerate(todo):
-        if until is not None and time.time() >= until:
-            say(f"data stopped: past ZNSAC_UNTIL, {len(todo) - i} datasets not made")
-            return
+        if until is not None:
+            left_s = until - time.time()
+            if left_s <= 0:
+                say(f"data stopped: past ZNSAC_UNTIL, {len(todo) - i} datasets not made")
+                return False
+            ready = ready_core_s(path, native)
+            if ready >= cores * left_s:
+                say(f"data paused: the datasets made hold {ready / 3600:.1f} core-hours of runs, more than {cores} "
+                    f"cores have before ZNSAC_UNTIL ({cores * left_s / 3600:.1f}); {len(todo) - i} not made")
+                return False
         task = name.split("-", 1)[0]
         say(f"making {name}")
         generate.make_dataset(f"znsac-{name}-v5", progress=False, _cache=caches.setdefault(task, {}))
         if not any(n.split("-", 1) in ([task, "medium"], [task, "expert"], [task, "medium-expert"]) for n in todo[i + 1:]):
             caches.pop(task, None)  # no later dataset of this task reuses its rollouts
     say("the queue's datasets are made")
+    return True
 
 
 def _read_queue(path: Path) -> list[tuple[str, str, list[str]]]:
@@ -184,8 +227,12 @@ def grid_here(grid: str, native_bf16: bool) -> str | None:
     return None if grid == "bf16_check" else grid
 
 
-def queue(path: Path, until: float | None = None) -> None:
-    from znsac import train
+def queue(path: Path, until: float | None = None, make_data: bool = False) -> None:
+    """The queue (the module docstring). With ``make_data`` (``queue --data-first``), where every line with
+    runs left waits for a dataset, the queue makes the first of them (in ``queue_datasets``' order) rather
+    than wait: ``data_for_queue`` with a deadline leaves datasets unmade when the made ones hold enough
+    work, and an estimate that proves long must not leave both cores waiting."""
+    from znsac import generate, train
     from znsac.errors import ConfigError
 
     native = train.native_bf16("cpu")
@@ -223,6 +270,11 @@ def queue(path: Path, until: float | None = None) -> None:
                 say("queue done: no line has runs left" if until is None or not tried
                     else "queue done: no line has runs left that fit before ZNSAC_UNTIL")
                 return
+            unmade = _not_made(queue_datasets(path, native)) if make_data else []
+            if unmade:
+                say(f"queue: every line with runs left waits for a dataset; making {unmade[0]}")
+                generate.make_dataset(f"znsac-{unmade[0]}-v5", progress=False)
+                continue
             if waiting_for != "; ".join(waiting):
                 waiting_for = "; ".join(waiting)
                 say(f"waiting for datasets: {waiting_for}")
@@ -256,9 +308,10 @@ def main(argv: list[str]) -> None:
         until = parse_until(until) if until else None
         files = [a for a in argv[1:] if a != "--data-first"]
         path = Path(files[0]) if files else REPO / "study" / "queue.txt"
-        if "--data-first" in argv[1:]:
+        first = "--data-first" in argv[1:]
+        if first:
             data_for_queue(path, until=until)
-        queue(path, until=until)
+        queue(path, until=until, make_data=first)
     else:
         sys.exit(__doc__)
 

@@ -132,6 +132,7 @@ def test_the_data_job_begins_no_dataset_after_the_deadline(pipeline, monkeypatch
     monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: ["hopper-medium", "hopper-random",
                                                                           "walker2d-medium"])
     monkeypatch.setattr(pipeline, "_not_made", lambda names: names)
+    monkeypatch.setattr(pipeline, "ready_core_s", lambda path, native: 0.0)  # no work ready: only the clock stops it
     monkeypatch.setattr(generate, "make_dataset", make)
     monkeypatch.setattr(pipeline.time, "time", lambda: clock[0])
     said = []
@@ -141,18 +142,82 @@ def test_the_data_job_begins_no_dataset_after_the_deadline(pipeline, monkeypatch
     assert said[-1] == "data stopped: past ZNSAC_UNTIL, 1 datasets not made"
 
 
+def test_with_a_deadline_the_data_job_pauses_once_the_made_datasets_hold_the_sessions_work(pipeline, monkeypatch,
+                                                                                             tmp_path):
+    """Two cores and two hours, each dataset 30 minutes to make: 2.5 core-hours of runs on the first
+    dataset (less than the 3 left to the two cores then), 1.5 more on the second (4 > 2), so the third is
+    not made."""
+    from znsac import generate
+
+    clock = [1_000_000.0]
+    made = []
+    work = {"hopper-medium": 2.5 * 3600, "hopper-random": 1.5 * 3600, "walker2d-medium": 3600}
+
+    def make(name, progress, _cache):
+        made.append(name.removeprefix("znsac-").removesuffix("-v5"))
+        clock[0] += 1800
+
+    monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: list(work))
+    monkeypatch.setattr(pipeline, "_not_made", lambda names: [n for n in names if n not in made])
+    monkeypatch.setattr(pipeline, "ready_core_s", lambda path, native: sum(work[n] for n in made))
+    monkeypatch.setattr(generate, "make_dataset", make)
+    monkeypatch.setattr(pipeline.time, "time", lambda: clock[0])
+    said = []
+    monkeypatch.setattr(pipeline, "say", said.append)
+    assert not pipeline.data_for_queue(tmp_path / "q.txt", until=clock[0] + 2 * 3600, cores=2)
+    assert made == ["hopper-medium", "hopper-random"]
+    assert said[-1] == ("data paused: the datasets made hold 4.0 core-hours of runs, more than 2 cores have "
+                        "before ZNSAC_UNTIL (2.0); 1 not made")
+    made.clear()
+    assert pipeline.data_for_queue(tmp_path / "q.txt", cores=2)  # no deadline: everything
+    assert made == list(work)
+
+
+def test_ready_work_counts_the_lines_up_to_the_first_that_waits_for_a_dataset(pipeline, monkeypatch, tmp_path):
+    monkeypatch.setattr(pipeline, "REPO", tmp_path)  # no run finished: every run of a made dataset is left
+    monkeypatch.setattr(pipeline, "_not_made", lambda names: [n for n in names if n != "hopper-medium"])
+    q = tmp_path / "queue.txt"
+    q.write_text("table1 hopper-medium td3_bc\nrho_sweep hopper-medium sac_bc\ntable1 hopper-medium td3_bc\n"
+                 "table1 hopper-medium,hopper-random sac_bc\nablation hopper-medium\n")
+    key = lambda algo: (algo, 256, 2, 256, "fp32")  # noqa: E731
+    rates = {key("td3_bc"): 0.01, key("sac_bc"): 0.02}
+    # table1 td3_bc: 3 runs x 100k x 0.01; rho_sweep's mean-abs arm: 5 rhos x 3 seeds x 100k x 0.02; the
+    # repeated line adds nothing; the hopper-random line waits, and its hopper-medium runs count (3 x 2,000 s);
+    # the ablation line after it does not
+    assert pipeline.ready_core_s(q, native_bf16=True, rates=rates) == pytest.approx(3_000 + 30_000 + 6_000)
+    q.write_text("ablation hopper-medium td3_bc\n")  # nothing waits: every line counts
+    assert pipeline.ready_core_s(q, native_bf16=True, rates=rates) == pytest.approx(2 * 3 * 1_000)
+
+
+def test_a_queue_that_makes_data_makes_the_next_dataset_rather_than_wait(pipeline, monkeypatch, tmp_path):
+    from znsac import generate
+
+    q = tmp_path / "queue.txt"
+    q.write_text("table1 hopper-medium a\ntable1 walker2d-medium a\n")
+    made = {"hopper-medium": True, "walker2d-medium": False}
+    left = {("table1", "hopper-medium"): 3, ("table1", "walker2d-medium"): 3}
+    calls, sleeps = fake_study(pipeline, monkeypatch, made, left)
+    monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: [n for n in made if left[("table1", n)]])
+    monkeypatch.setattr(pipeline, "_not_made", lambda names: [n for n in names if not made[n]])
+    monkeypatch.setattr(generate, "make_dataset",
+                        lambda name, progress: made.__setitem__(name.removeprefix("znsac-").removesuffix("-v5"), True))
+    pipeline.queue(q, make_data=True)
+    assert calls == [("table1", ("hopper-medium",)), ("table1", ("walker2d-medium",))] and sleeps == []
+
+
 def test_queue_data_first_makes_the_datasets_then_runs_the_queue_in_one_process(pipeline, monkeypatch, tmp_path):
     """The command line: ``queue --data-first [FILE]`` is the data job and then a queue, with one deadline."""
     steps = []
     monkeypatch.setattr(pipeline, "data_for_queue", lambda path, until=None: steps.append(("data", path, until)))
-    monkeypatch.setattr(pipeline, "queue", lambda path, until=None: steps.append(("queue", path, until)))
+    monkeypatch.setattr(pipeline, "queue", lambda path, until=None, make_data=False: steps.append(
+        ("queue", path, until, make_data)))
     monkeypatch.setenv("ZNSAC_UNTIL", "2026-12-18T13:30")
     q, until = tmp_path / "q.txt", sweep.parse_until("2026-12-18T13:30")
     pipeline.main(["queue", "--data-first", str(q)])
-    assert steps == [("data", q, until), ("queue", q, until)]
+    assert steps == [("data", q, until), ("queue", q, until, True)]
     steps.clear()
     pipeline.main(["queue", str(q)])
-    assert steps == [("queue", q, until)]
+    assert steps == [("queue", q, until, False)]
     steps.clear()
     pipeline.main(["queue", "--data-first"])
     assert [s[1] for s in steps] == [REPO / "study" / "queue.txt"] * 2
