@@ -362,6 +362,23 @@ def test_until_defers_what_would_end_too_late_and_splits_a_stack_that_does_not_f
         sweep.run_sweep(runs, backend="ray", until=time.time())
 
 
+def test_until_measures_the_speed_again_before_each_start(tmp_path, data_dir, monkeypatch):
+    """A stack split by the deadline: its second part is admitted at the speed measured after the first
+    ended (here 10x slower), and so deferred."""
+    runs = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-random", algos="td3_bc", seeds="0,1",
+                        data_dir=data_dir, overrides={"hidden": 32, "batch_size": 64, "steps": 60, "eval_every": 0})
+    key = sweep._rate_key(runs[0].config.to_dict())
+    speeds = []
+
+    def measured(roots, cpu=None):
+        speeds.append(1.0 if not speeds else 10.0)
+        return {key: speeds[-1]}
+
+    monkeypatch.setattr(sweep, "measured_rates", measured)
+    report = sweep.run_sweep(runs, workers=1, until=time.time() + 100, log=lambda m: None)
+    assert report.done == [runs[0].name] and report.deferred == [runs[1].name] and speeds == [1.0, 10.0]
+
+
 # --------------------------------------------------------------------------- failures
 
 

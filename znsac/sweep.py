@@ -23,8 +23,8 @@ A failed run (an exception, or its worker process died) is reported with its err
 once, alone; it never stops the rest of the sweep.
 
 A deadline (``until``, ``znsac sweep --until``; local backend): a group starts only if it is expected
-to finish before it, at the measured speed of earlier runs (:func:`core_s_per_step`) times
-:data:`UNTIL_MARGIN`; a group that does not fit starts with as many of its runs as fit, and the rest
+to finish before it, at the measured speed of earlier runs (:func:`core_s_per_step`, measured again
+before each start) times :data:`UNTIL_MARGIN`; a group that does not fit starts with as many of its runs as fit, and the rest
 waits for the next free worker, where it is measured against the time then left. What fits nowhere is
 *deferred*: reported, never started, its directory untouched. For sessions that end at a known time on
 a machine that may not come back: a run killed at the end loses everything since its last checkpoint
@@ -1091,15 +1091,21 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
 
     engine = _LocalBackend(workers) if backend == "local" else _RayBackend(address, workers, log)
     if until is not None:
-        if rates is None:
-            from znsac.train import cpu_model
-
-            rates = measured_rates({r.out.parents[2] for r in todo}, cpu=cpu_model())
-
-        def run_s(r: RunSpec) -> float:
-            return core_s_per_step(r.config, rates)[0] * max(0, r.config.steps - starts[r.name])
+        fixed_rates = rates
 
         def admit(group: Group) -> tuple[Group | None, Group | None]:
+            # measured again at every start: a group that ended in this sweep (the first on a CPU new to
+            # the records, say) sets the speed of the next
+            if fixed_rates is None:
+                from znsac.train import cpu_model
+
+                rates = measured_rates({r.out.parents[2] for r in todo}, cpu=cpu_model())
+            else:
+                rates = fixed_rates
+
+            def run_s(r: RunSpec) -> float:
+                return core_s_per_step(r.config, rates)[0] * max(0, r.config.steps - starts[r.name])
+
             left = until - time.time()
             m = runs_that_fit([run_s(r) for r in group.runs], left)
             if m < len(group.runs):
