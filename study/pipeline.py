@@ -177,6 +177,7 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
     EPYC of session 10), and a dataset made for runs that a later session trains is made again there.
     Returns whether every dataset the queue needs is made."""
     from znsac import generate, train
+    from znsac.errors import DataError
 
     native = train.native_bf16("cpu")
     names = queue_datasets(path, native)
@@ -197,7 +198,11 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
                 return False
         task = name.split("-", 1)[0]
         say(f"making {name}")
-        generate.make_dataset(f"znsac-{name}-v5", progress=False, _cache=caches.setdefault(task, {}))
+        try:
+            generate.make_dataset(f"znsac-{name}-v5", progress=False, _cache=caches.setdefault(task, {}))
+        except DataError as e:  # this machine does not reproduce the committed datasets: none will do
+            say(f"data stopped: {e}")
+            return False
         if not any(n.split("-", 1) in ([task, "medium"], [task, "expert"], [task, "medium-expert"]) for n in todo[i + 1:]):
             caches.pop(task, None)  # no later dataset of this task reuses its rollouts
     say("the queue's datasets are made")
@@ -233,7 +238,7 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
     than wait: ``data_for_queue`` with a deadline leaves datasets unmade when the made ones hold enough
     work, and an estimate that proves long must not leave both cores waiting."""
     from znsac import generate, train
-    from znsac.errors import ConfigError
+    from znsac.errors import ConfigError, DataError
 
     native = train.native_bf16("cpu")
     if not native:
@@ -273,7 +278,11 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
             unmade = _not_made(queue_datasets(path, native)) if make_data else []
             if unmade:
                 say(f"queue: every line with runs left waits for a dataset; making {unmade[0]}")
-                generate.make_dataset(f"znsac-{unmade[0]}-v5", progress=False)
+                try:
+                    generate.make_dataset(f"znsac-{unmade[0]}-v5", progress=False)
+                except DataError as e:
+                    say(f"queue: no more datasets made here: {e}")
+                    make_data = False
                 continue
             if waiting_for != "; ".join(waiting):
                 waiting_for = "; ".join(waiting)

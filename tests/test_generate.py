@@ -370,6 +370,26 @@ class TestMakeDataset:
         if kind != "random":
             assert len(md["behaviour_policy_sha256"]) >= 64
 
+    def test_a_dataset_that_does_not_reproduce_its_manifest_entry_is_refused_and_nothing_written(self, tmp_path):
+        """Another machine's draw of a committed dataset (session 10: the AMD EPYC's) must not replace it."""
+        manifest = tmp_path / "manifest.json"
+        path = gen.make_dataset("hopper-random", out_dir=tmp_path, size=500, progress=False, manifest=manifest)
+        entry = gen.manifest_datasets(manifest)["znsac-hopper-random-v5"]
+        assert gen.make_dataset("hopper-random", out_dir=tmp_path, size=500, progress=False, manifest=manifest) == path
+        # as if the committed arrays had been made on a machine that draws otherwise
+        gen.update_manifest(manifest, datasets={"znsac-hopper-random-v5": {**entry, "array_hash": "0" * 64}})
+        before = (path.read_bytes(), manifest.read_bytes())
+        with pytest.raises(DataError, match=r"made here with array hash [0-9a-f]{12}, but .*manifest.json holds "
+                                            r"000000000000 for the same recipe .* does not reproduce the committed "
+                                            r"dataset; nothing was written"):
+            gen.make_dataset("hopper-random", out_dir=tmp_path, size=500, progress=False, manifest=manifest)
+        assert (path.read_bytes(), manifest.read_bytes()) == before
+        # another recipe is another dataset, made on purpose: its entry replaces the old one
+        gen.make_dataset("hopper-random", out_dir=tmp_path, size=400, progress=False, manifest=manifest)
+        assert gen.manifest_datasets(manifest)["znsac-hopper-random-v5"]["size_requested"] == 400
+        # and without a manifest there is nothing to compare with
+        gen.make_dataset("hopper-random", out_dir=tmp_path / "free", size=500, progress=False, manifest=None)
+
     def test_timeouts_at_the_time_limit(self, tmp_path):
         arrays, meta = gen.generate_arrays("halfcheetah-random", size=2500, seed=1, n_envs=2)
         assert arrays["rewards"].shape[0] == 2000 and meta["episodes"] == 2

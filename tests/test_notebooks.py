@@ -179,11 +179,12 @@ def test_final_metric_averages_the_last_or_first_fraction_of_each_run():
     assert first.to_dict() == {"a": 1.0, "b": 101.0}  # mean of the first 3
     assert book.final_metric(frame, "alpha", 0.01)["alpha"].tolist() == [9.0, 109.0]  # at least one row
 
-def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5, precision="fp32"):
+def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5, precision="fp32", dataset_meta=None):
     cfg = Config(algo=algo, dataset=dataset, seed=seed, steps=steps, final_evals=2, rho=rho, precision=precision)
     run = root / book.run_dir_name(cfg)
     run.mkdir(parents=True)
-    results.atomic_write_json(run / results.CONFIG_FILE, {"config": cfg.to_dict(), "meta": {"env": "hopper"}})
+    meta = {"env": "hopper"} | ({"dataset": {"metadata": dataset_meta}} if dataset_meta else {})
+    results.atomic_write_json(run / results.CONFIG_FILE, {"config": cfg.to_dict(), "meta": meta})
     rows = [{"step": (i + 1) * steps // len(scores), "wall_s": float(i), "return_mean": 1.0, "score": s}
             for i, s in enumerate(scores)]
     results.atomic_write_text(run / results.EVALS_FILE, results.rows_to_csv(rows))
@@ -205,6 +206,23 @@ def test_study_runs_are_read_and_the_largest_budget_kept(tmp_path):
     with pytest.raises(Exception, match="no finished runs"):
         book.get_runs([("znsac_bc", "zscore")], dataset="hopper-medium", rhos=[2.5], results_dir=str(tmp_path),
                       smoke=False)
+
+
+def test_a_run_on_another_draw_of_a_committed_dataset_is_not_read(tmp_path):
+    """The committed hopper-medium's recipe with other arrays (as the AMD EPYC of session 10 drew it)."""
+    from znsac import generate
+
+    entry = generate.manifest_datasets(book.MANIFEST)["znsac-hopper-medium-v5"]
+    (policy, sha), = entry["made_from"].items()
+    md = {f: entry[f] for f in generate.RECIPE_FIELDS} | {"kind": "medium", "medium_policy": policy,
+                                                           "medium_policy_sha256": sha}
+    fake_run(tmp_path, "td3_bc", "hopper-medium", 0, 1000, [1.0], dataset_meta=md | {"array_hash": entry["array_hash"]})
+    fake_run(tmp_path, "td3_bc", "hopper-medium", 1, 1000, [2.0], dataset_meta=md | {"array_hash": "f" * 64})
+    fake_run(tmp_path, "td3_bc", "hopper-medium", 2, 1000, [3.0], dataset_meta=md | {"array_hash": "f" * 64,
+                                                                                     "size_requested": 5000})
+    recs = book.find_study_runs(tmp_path, [("td3_bc", "mean_abs")])
+    assert sorted(r.config["seed"] for r in recs) == [0, 2]  # seed 2's dataset is another recipe, not a draw
+    assert generate.other_draw(md | {"array_hash": "f" * 64}, entry) and not generate.other_draw(md, None)
 
 
 def test_a_run_found_twice_counts_once(tmp_path):

@@ -205,6 +205,42 @@ def test_a_queue_that_makes_data_makes_the_next_dataset_rather_than_wait(pipelin
     assert calls == [("table1", ("hopper-medium",)), ("table1", ("walker2d-medium",))] and sleeps == []
 
 
+def test_a_machine_that_does_not_reproduce_the_datasets_makes_none_and_trains_on_none(pipeline, monkeypatch,
+                                                                                       tmp_path):
+    from znsac import generate
+    from znsac.errors import DataError
+
+    tries = []
+
+    def make(name, progress, _cache=None):
+        tries.append(name)
+        raise DataError(f"dataset {name!r}: made here with array hash 0123, ...: does not reproduce")
+
+    monkeypatch.setattr(generate, "make_dataset", make)
+    monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: ["hopper-medium", "hopper-random"])
+    monkeypatch.setattr(pipeline, "_not_made", lambda names: names)
+    said = []
+    monkeypatch.setattr(pipeline, "say", said.append)
+    assert not pipeline.data_for_queue(tmp_path / "q.txt")
+    assert tries == ["znsac-hopper-medium-v5"] and said[-1].startswith("data stopped: dataset 'znsac-hopper-medium-v5'")
+    # the queue that would make the next dataset tries once, then waits like any other
+    q = tmp_path / "queue.txt"
+    q.write_text("table1 hopper-medium a\n")
+    calls, sleeps = fake_study(pipeline, monkeypatch, {"hopper-medium": False}, {("table1", "hopper-medium"): 3})
+    monkeypatch.setattr(pipeline, "_not_made", lambda names: names)
+    monkeypatch.setattr(pipeline.time, "time", lambda: 0.0)
+    class Waited(Exception):
+        pass
+
+    def sleep(s):  # the queue waits for a dataset no one will make: stop the test there
+        raise Waited
+
+    monkeypatch.setattr(pipeline.time, "sleep", sleep)
+    with pytest.raises(Waited):
+        pipeline.queue(q, make_data=True)
+    assert len(tries) == 2 and calls == [] and any(m.startswith("queue: no more datasets made here") for m in said)
+
+
 def test_queue_data_first_makes_the_datasets_then_runs_the_queue_in_one_process(pipeline, monkeypatch, tmp_path):
     """The command line: ``queue --data-first [FILE]`` is the data job and then a queue, with one deadline."""
     steps = []

@@ -312,8 +312,13 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
     ``precision``: ``"fp32"``, ``"bf16"``, None (any), or ``"study"`` (the default, what the study's
     pages read): every fp32 run, and a bf16 run only if its algorithm's bf16 side-by-side passes
     (``bf16_passed``) and no fp32 run of the same config exists (so the ``bf16_check`` twins never
-    enter, and an fp32 run is always preferred)."""
+    enter, and an fp32 run is always preferred).
+
+    A run trained on another draw of one of our datasets (``generate.other_draw``: the manifest's
+    recipe, other arrays, as a machine that does not reproduce the committed dataset makes it) is
+    never read: the study's cells hold the committed datasets' runs only."""
     from znsac.config import PRECISIONS
+    from znsac.generate import manifest_datasets, other_draw
 
     if precision not in (None, "study", *PRECISIONS):
         raise ConfigError(f"precision: {precision!r} is not one of study, {', '.join(PRECISIONS)} or None")
@@ -321,9 +326,12 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
     settings = {name: getattr(defaults, name) for name in SIDE_STUDY_FIELDS} | dict(settings or {})
     want = {(canonical_algo(a, n), n) for a, n in variants}
     ds = None if datasets is None else {canonical_dataset(d) for d in datasets}
+    entries = manifest_datasets(MANIFEST)
     recs = []
     for rec in _finished([repo_path(results_dir)]):
         c = rec.config
+        if other_draw(rec.meta.get("dataset", {}).get("metadata", {}), entries.get(canonical_dataset(c["dataset"]))):
+            continue
         if (canonical_algo(c["algo"], c["q_normalization"]), c["q_normalization"]) not in want:
             continue
         if ds is not None and canonical_dataset(c["dataset"]) not in ds:

@@ -1493,6 +1493,8 @@ def make_dataset(
     arrays, meta = generate_arrays(name, size, seed, behaviour_dir, n_envs, progress, _cache, workers)
     meta["generation_s"] = 0.0  # filled in the manifest only: the file's bytes stay deterministic
     parsed = parse_dataset_name(name)
+    if manifest is not None:
+        _check_reproduced(parsed.name, meta, manifest_datasets(manifest).get(parsed.name), manifest)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / parsed.filename
@@ -1513,16 +1515,57 @@ def make_dataset(
     return path
 
 
-def _manifest_entry(parsed, path: Path, meta: Mapping[str, Any], behaviour_dir, elapsed: float) -> dict[str, Any]:
-    from znsac.scores import D4RL_REF_SCORES, d4rl_normalized_score
+#: What fixes a dataset's arrays besides the machine: a manifest entry with the same values is the
+#: same dataset, and a regenerated one must have its ``array_hash``.
+RECIPE_FIELDS = ("size_requested", "seed", "n_envs", "generator_version")
 
-    ref_min, ref_max = D4RL_REF_SCORES[parsed.env]
+
+def other_draw(meta: Mapping[str, Any], entry: Mapping[str, Any] | None) -> bool:
+    """Whether a dataset's metadata (``generate_arrays``' meta, or a file's ``metadata/*``) has the recipe
+    of a manifest ``entry`` (``RECIPE_FIELDS`` and the same behaviour files) but other arrays: the same
+    dataset drawn otherwise, on a machine that does not reproduce the entry. False for another recipe
+    (a size, seed or policy of its own: another dataset) and where there is no entry."""
+    if entry is None or meta.get("array_hash") == entry.get("array_hash"):
+        return False
+    same_recipe = all(meta.get(f) == entry.get(f) for f in RECIPE_FIELDS)
+    return same_recipe and _made_from(meta) == entry.get("made_from")
+
+
+def _check_reproduced(name: str, meta: Mapping[str, Any], entry: Mapping[str, Any] | None, manifest) -> None:
+    """Refuse a dataset made to a manifest entry's recipe (``RECIPE_FIELDS``, the same behaviour files)
+    whose arrays differ from the entry's: written, it would replace the committed dataset with another
+    draw, and the runs trained on it would mix with those trained on the committed one.
+
+    The cause seen (session 10): the behaviour policy's forward pass. MKL picks its matmul code by CPU,
+    and on an AMD EPYC without AVX-512 the sampled actions differ in their last bits from those of the
+    AVX-512 Xeons that made the committed datasets; MuJoCo then amplifies the difference into other
+    episodes. (``MKL_CBWR=COMPATIBLE`` changes the arrays on one machine too.)"""
+    if not other_draw(meta, entry):
+        return
+    from znsac.train import cpu_flags, cpu_model
+
+    isa = "with AVX-512" if "avx512f" in cpu_flags() else "without AVX-512"
+    raise DataError(f"dataset {name!r}: made here with array hash {meta['array_hash'][:12]}, but {manifest} "
+                    f"holds {entry['array_hash'][:12]} for the same recipe and behaviour files: this machine "
+                    f"({cpu_model()}, {isa}) does not reproduce the committed dataset; nothing was written")
+
+
+def _made_from(meta: Mapping[str, Any]) -> dict[str, str]:
+    """The behaviour files a dataset was made from, with their sha256 (the manifest's ``made_from``)."""
     made_from = {}
     for key in ("medium_policy", "expert_policy"):
         if key in meta:
             made_from[meta[key]] = meta[f"{key}_sha256"]
-    if parsed.kind == "medium-replay":
+    if meta.get("kind") == "medium-replay":
         made_from[meta["behaviour_policy"]] = meta["behaviour_policy_sha256"]
+    return made_from
+
+
+def _manifest_entry(parsed, path: Path, meta: Mapping[str, Any], behaviour_dir, elapsed: float) -> dict[str, Any]:
+    from znsac.scores import D4RL_REF_SCORES, d4rl_normalized_score
+
+    ref_min, ref_max = D4RL_REF_SCORES[parsed.env]
+    made_from = _made_from(meta)
     return {
         "file": parsed.filename, "env_id": meta["env_id"], "kind": parsed.kind,
         "samples": meta["samples"], "episodes": meta["episodes"], "size_requested": meta["size_requested"],
@@ -1643,7 +1686,8 @@ def verify(name: str, manifest: str | os.PathLike = DEFAULT_MANIFEST,
 
 __all__ = [
     "GENERATOR_VERSION", "ReplayBuffer", "collect", "dataset_episode_seeds", "generate_arrays",
-    "load_behaviour", "load_policy", "load_run", "make_all", "make_dataset", "manifest_datasets", "pack_run",
+    "load_behaviour", "load_policy", "load_run", "make_all", "make_dataset", "manifest_datasets", "other_draw",
+    "pack_run",
     "random_returns",
     "replay_episodes", "save_policy", "select_policies", "sha256_file", "task_references",
     "train_behaviour", "train_episode_seed", "unpack_run", "update_manifest", "verify", "versions",

@@ -76,6 +76,15 @@ def cpu_model(cpuinfo: str | None = None) -> str:
     return "unknown"
 
 
+def cpu_flags(cpuinfo: str | None = None) -> set[str]:
+    """The CPU's feature flags (``/proc/cpuinfo``, or ``cpuinfo``'s text); empty where none can be read."""
+    flags: set[str] = set()
+    for line in _cpuinfo(cpuinfo).splitlines():
+        if line.startswith("flags"):
+            flags.update(line.split(":", 1)[1].split())
+    return flags
+
+
 def native_bf16(device: torch.device | str = "cpu", cpuinfo: str | None = None) -> bool:
     """Whether ``device`` multiplies bf16 natively, so that ``precision = "bf16"`` is a speed-up there:
     a CUDA device that supports bf16, or a CPU with one of :data:`NATIVE_BF16_CPU_FLAGS` among the
@@ -83,11 +92,7 @@ def native_bf16(device: torch.device | str = "cpu", cpuinfo: str | None = None) 
     device = torch.device(device)
     if device.type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-    flags: set[str] = set()
-    for line in _cpuinfo(cpuinfo).splitlines():
-        if line.startswith("flags"):
-            flags.update(line.split(":", 1)[1].split())
-    return any(f in flags for f in NATIVE_BF16_CPU_FLAGS)
+    return any(f in cpu_flags(cpuinfo) for f in NATIVE_BF16_CPU_FLAGS)
 
 
 def resolve_device(config: Config) -> torch.device:
