@@ -225,6 +225,31 @@ def test_a_run_on_another_draw_of_a_committed_dataset_is_not_read(tmp_path):
     assert generate.other_draw(md | {"array_hash": "f" * 64}, entry) and not generate.other_draw(md, None)
 
 
+def test_draw_comparison_puts_each_run_on_another_draw_beside_its_committed_twin(tmp_path):
+    from znsac import generate
+
+    entry = generate.manifest_datasets(book.MANIFEST)["znsac-hopper-medium-v5"]
+    (policy, sha), = entry["made_from"].items()
+    md = {f: entry[f] for f in generate.RECIPE_FIELDS} | {"kind": "medium", "medium_policy": policy,
+                                                           "medium_policy_sha256": sha, "samples": 999_707}
+    study, variant = tmp_path / "results", tmp_path / "variants"
+    assert book.draw_comparison(variant, study)[1] is None  # nothing yet
+    for seed, (committed, other) in enumerate([(28.0, 30.0), (28.5, 29.5), (27.5, 31.0)]):
+        fake_run(study, "sac_bc", "hopper-medium", seed, 1000, [committed, committed],
+                 dataset_meta=md | {"array_hash": entry["array_hash"], "return_mean": 841.9})
+        fake_run(variant, "sac_bc", "/elsewhere/znsac_hopper_medium-v5.hdf5", seed, 1000, [other, other],
+                 dataset_meta=md | {"array_hash": "c583d4e51f7e" + "0" * 52, "return_mean": 841.8})
+    fake_run(variant, "td3_bc", "/elsewhere/znsac_hopper_medium-v5.hdf5", 0, 1000, [5.0, 5.0],  # no twin: left out
+             dataset_meta=md | {"array_hash": "c583d4e51f7e" + "0" * 52})
+    per_run, cmp = book.draw_comparison(variant, study)
+    assert list(per_run["draw"]) == ["committed"] * 3 + ["other"] * 3 and set(per_run["variant"]) == {"SAC-BC"}
+    assert list(per_run["arrays"]) == [entry["array_hash"][:12]] * 3 + ["c583d4e51f7e"] * 3
+    assert cmp.effect == pytest.approx((30.0 + 29.5 + 31.0) / 3 - 28.0) and cmp.low < cmp.effect < cmp.high
+    assert cmp.tasks == ["SAC-BC on znsac-hopper-medium-v5"]
+    # and the study's own pages never see the other draw
+    assert all("variants" not in str(r.path) for r in book.find_study_runs(variant, [("sac_bc", "mean_abs")]))
+
+
 def test_a_run_found_twice_counts_once(tmp_path):
     a = fake_run(tmp_path / "table1", "td3_bc", "hopper-medium", 0, 1000, [1.0, 2.0])
     b = fake_run(tmp_path / "ablation", "td3_bc", "znsac-hopper-medium-v5", 0, 1000, [1.0, 2.0])  # the same run

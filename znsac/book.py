@@ -966,6 +966,50 @@ def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str
     return pd.DataFrame(rows)
 
 
+#: Runs trained on other draws of our datasets (``generate.other_draw``), kept apart from the study's.
+VARIANT_RESULTS = "data/variant_results"
+
+
+def draw_comparison(variant_dir: str | os.PathLike = VARIANT_RESULTS, results_dir: str | os.PathLike = DEFAULT_RESULTS
+                    ) -> tuple[pd.DataFrame, stats.Comparison | None]:
+    """The finished runs under ``variant_dir`` that trained on another draw of one of our datasets (the
+    manifest's recipe, other arrays: ``generate.other_draw``), each beside its twin, the study's run of
+    the same config and seed on the committed draw (``find_study_runs``).
+
+    Returns ``(per_run, comparison)``. ``per_run``: one row per run of a cell that has runs on both
+    draws; columns variant, dataset_name, seed, draw (``committed`` or ``other``), arrays (the first 12
+    hex digits of the dataset's ``array_hash``), dataset_return (its behaviour return), dataset_samples,
+    cpu (``run_cpu``) and score (Table 1's statistic). ``comparison``: ``stats.compare`` of "the other
+    draw scores higher", a cell (variant and dataset) for a task, or None where no cell has both."""
+    from znsac.generate import manifest_datasets, other_draw
+
+    entries = manifest_datasets(MANIFEST)
+    other = [r for r in _finished([repo_path(variant_dir)])
+             if other_draw(r.meta.get("dataset", {}).get("metadata", {}), entries.get(canonical_dataset(r.config["dataset"])))]
+    keys = {_identity_key(r.config) for r in other}
+    variants = sorted({(r.config["algo"], r.config["q_normalization"]) for r in other})
+    twins = [r for r in find_study_runs(results_dir, variants, sorted({canonical_dataset(r.config["dataset"]) for r in other}))
+             if _identity_key(r.config) in keys] if other else []
+    twin_keys = {_identity_key(r.config) for r in twins}
+    other = [r for r in other if _identity_key(r.config) in twin_keys]
+    cols = ["variant", "dataset_name", "seed", "draw", "arrays", "dataset_return", "dataset_samples", "cpu", "score"]
+    if not other:
+        return pd.DataFrame(columns=cols), None
+    draw = {str(r.path): "other" for r in other} | {str(r.path): "committed" for r in twins}
+    by_path = {str(r.path): r for r in other + twins}
+    per_run = run_scores(Runs("study", other + twins).evals())
+    per_run["draw"] = per_run["run"].map(draw)
+    md = {p: r.meta.get("dataset", {}).get("metadata", {}) for p, r in by_path.items()}
+    per_run["arrays"] = per_run["run"].map(lambda p: str(md[p].get("array_hash", ""))[:12])
+    per_run["dataset_return"] = per_run["run"].map(lambda p: md[p].get("return_mean", float("nan")))
+    per_run["dataset_samples"] = per_run["run"].map(lambda p: md[p].get("samples"))
+    per_run["cpu"] = per_run["run"].map(lambda p: run_cpu(by_path[p]))
+    per_run["cell"] = per_run["variant"] + " on " + per_run["dataset_name"]
+    cmp = stats.compare(per_run, "other", "committed", by="draw", task="cell")
+    per_run = per_run.sort_values(["variant", "dataset_name", "draw", "seed"], ignore_index=True)
+    return per_run[cols], cmp
+
+
 def run_cpu(rec: results.RunRecord) -> str:
     """The CPU model that a run's last finished attempt ran on (its ``end`` line's ``cpu`` in the sweep's
     attempt log), or "not recorded" (a run outside a sweep, or a line older than the field)."""
