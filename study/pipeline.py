@@ -16,6 +16,10 @@ committed policies).
 order the queue needs them (``data_for_queue``); start the queues beside it, and each line runs once its
 datasets are made.
 
+A machine that does not reproduce the committed datasets (``generate.other_draw``: on the AMD EPYC of
+session 10, without AVX-512, MKL's matmuls draw other actions) gets no dataset: ``make_dataset`` refuses
+the first one it makes there, the data job stops, and the queues train nothing (the data chapter).
+
 ``queue --data-first``: on a fresh 2-core machine, one core's job: it makes the queue's datasets, then
 becomes a queue. Start a plain ``queue`` beside it (it waits for the first dataset, minutes), and there are
 never more jobs than cores. With ``ZNSAC_UNTIL`` it makes only the datasets whose runs the session can
