@@ -24,12 +24,12 @@ once, alone; it never stops the rest of the sweep.
 
 A deadline (``until``, ``znsac sweep --until``; local backend): a group starts only if it is expected
 to finish before it, at the measured speed of earlier runs (:func:`core_s_per_step`, measured again
-before each start) times :data:`UNTIL_MARGIN`; a group that does not fit starts with as many of its runs as fit, and the rest
-waits for the next free worker, where it is measured against the time then left. What fits nowhere is
-*deferred*: reported, never started, its directory untouched. For sessions that end at a known time on
-a machine that may not come back: a run killed at the end loses everything since its last checkpoint
-when the checkpoint does not survive, and a smaller stack costs little (K = 4 and 8 train at about the
-same core-seconds per run-step, ``make bench``).
+before each start) times :data:`UNTIL_MARGIN`; a group that does not fit starts with as many of its
+runs as fit, and the rest waits for the next free worker, where it is measured against the time then
+left. What fits nowhere is *deferred*: reported, never started, its directory untouched. For sessions
+that end at a known time on a machine that may not come back: a run killed at the end loses everything
+since its last checkpoint when the checkpoint does not survive, and a smaller stack costs little (K = 4
+and 8 train at about the same core-seconds per run-step, ``make bench``).
 
 Backends. ``local``: ``workers`` processes (one torch thread each), each training one group of runs
 at a time; runs that differ only in seed, dataset of one task and rho (``train.STACKABLE_FIELDS``) and
