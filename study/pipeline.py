@@ -23,9 +23,9 @@ the first one it makes there, the data job stops, and the queues train nothing (
 ``queue --data-first``: on a fresh 2-core machine, one core's job: it makes the queue's datasets, then
 becomes a queue. Start a plain ``queue`` beside it (it waits for the first dataset, minutes), and there are
 never more jobs than cores. With ``ZNSAC_UNTIL`` it makes only the datasets whose runs the session can
-train (``data_for_queue``), and later makes the next one whenever every line with runs left waits for one. A data job beside two queues put three processes on two cores (session 10,
-an AMD EPYC): BCQ trained at 122 ms per step there against 60 ms beside one other process, and the
-data job itself slowed as much.
+train (``data_for_queue``), and later makes the next one whenever every line with runs left waits for
+one. A data job beside two queues put three processes on two cores (session 10, an AMD EPYC): BCQ trained
+at 122 ms per step there against 60 ms beside one other process, and the data job itself slowed as much.
 
 ``queue``: each line ``GRID DATASETS [ALGOS]`` is ``znsac sweep GRID --budget reduced --datasets DATASETS
 --algos ALGOS --workers 1 --results data/results``, run for those of its datasets that are made already
@@ -168,7 +168,7 @@ def ready_core_s(path: Path, native_bf16: bool, rates: dict | None = None) -> fl
     return sum(seen.values())
 
 
-def data_for_queue(path: Path, until: float | None = None, cores: int | None = None) -> bool:
+def data_for_queue(path: Path, until: float | None = None, cores: int | None = None) -> str:
     """Make the datasets that the queue's lines need and this machine lacks, in the queue's order
     (``queue_datasets``): on a fresh machine the first sweeps can start within minutes, rather than after
     all twenty datasets, and a dataset whose runs are all finished is not made. A task's medium and
@@ -179,7 +179,8 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
     process may use) busy until then, or once ``until`` has passed. A fresh machine makes its datasets
     again each session (about 36 min of a core for all twenty on the AMX machine, some 2 h on the AMD
     EPYC of session 10), and a dataset made for runs that a later session trains is made again there.
-    Returns whether every dataset the queue needs is made."""
+    Returns ``"made"`` (every dataset the queue needs), ``"paused"`` (enough work made), ``"late"`` (past
+    ``until``) or ``"refused"`` (``make_dataset`` refused a dataset: this machine does not reproduce them)."""
     from znsac import generate, train
     from znsac.errors import DataError
 
@@ -194,23 +195,23 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
             left_s = until - time.time()
             if left_s <= 0:
                 say(f"data stopped: past ZNSAC_UNTIL, {len(todo) - i} datasets not made")
-                return False
+                return "late"
             ready = ready_core_s(path, native)
             if ready >= cores * left_s:
                 say(f"data paused: the datasets made hold {ready / 3600:.1f} core-hours of runs, more than {cores} "
                     f"cores have before ZNSAC_UNTIL ({cores * left_s / 3600:.1f}); {len(todo) - i} not made")
-                return False
+                return "paused"
         task = name.split("-", 1)[0]
         say(f"making {name}")
         try:
             generate.make_dataset(f"znsac-{name}-v5", progress=False, _cache=caches.setdefault(task, {}))
         except DataError as e:  # this machine does not reproduce the committed datasets: none will do
             say(f"data stopped: {e}")
-            return False
+            return "refused"
         if not any(n.split("-", 1) in ([task, "medium"], [task, "expert"], [task, "medium-expert"]) for n in todo[i + 1:]):
             caches.pop(task, None)  # no later dataset of this task reuses its rollouts
     say("the queue's datasets are made")
-    return True
+    return "made"
 
 
 def _read_queue(path: Path) -> list[tuple[str, str, list[str]]]:
@@ -321,10 +322,10 @@ def main(argv: list[str]) -> None:
         until = parse_until(until) if until else None
         files = [a for a in argv[1:] if a != "--data-first"]
         path = Path(files[0]) if files else REPO / "study" / "queue.txt"
-        first = "--data-first" in argv[1:]
-        if first:
-            data_for_queue(path, until=until)
-        queue(path, until=until, make_data=first)
+        make_data = "--data-first" in argv[1:]
+        if make_data:  # a machine that refused one dataset would refuse the next: the queue makes none
+            make_data = data_for_queue(path, until=until) != "refused"
+        queue(path, until=until, make_data=make_data)
     else:
         sys.exit(__doc__)
 

@@ -137,7 +137,7 @@ def test_the_data_job_begins_no_dataset_after_the_deadline(pipeline, monkeypatch
     monkeypatch.setattr(pipeline.time, "time", lambda: clock[0])
     said = []
     monkeypatch.setattr(pipeline, "say", said.append)
-    pipeline.data_for_queue(tmp_path / "queue.txt", until=clock[0] + 3600)
+    assert pipeline.data_for_queue(tmp_path / "queue.txt", until=clock[0] + 3600) == "late"
     assert made == ["znsac-hopper-medium-v5", "znsac-hopper-random-v5"]  # the second began before the hour was up
     assert said[-1] == "data stopped: past ZNSAC_UNTIL, 1 datasets not made"
 
@@ -164,12 +164,12 @@ def test_with_a_deadline_the_data_job_pauses_once_the_made_datasets_hold_the_ses
     monkeypatch.setattr(pipeline.time, "time", lambda: clock[0])
     said = []
     monkeypatch.setattr(pipeline, "say", said.append)
-    assert not pipeline.data_for_queue(tmp_path / "q.txt", until=clock[0] + 2 * 3600, cores=2)
+    assert pipeline.data_for_queue(tmp_path / "q.txt", until=clock[0] + 2 * 3600, cores=2) == "paused"
     assert made == ["hopper-medium", "hopper-random"]
     assert said[-1] == ("data paused: the datasets made hold 4.0 core-hours of runs, more than 2 cores have "
                         "before ZNSAC_UNTIL (2.0); 1 not made")
     made.clear()
-    assert pipeline.data_for_queue(tmp_path / "q.txt", cores=2)  # no deadline: everything
+    assert pipeline.data_for_queue(tmp_path / "q.txt", cores=2) == "made"  # no deadline: everything
     assert made == list(work)
 
 
@@ -221,7 +221,7 @@ def test_a_machine_that_does_not_reproduce_the_datasets_makes_none_and_trains_on
     monkeypatch.setattr(pipeline, "_not_made", lambda names: names)
     said = []
     monkeypatch.setattr(pipeline, "say", said.append)
-    assert not pipeline.data_for_queue(tmp_path / "q.txt")
+    assert pipeline.data_for_queue(tmp_path / "q.txt") == "refused"
     assert tries == ["znsac-hopper-medium-v5"] and said[-1].startswith("data stopped: dataset 'znsac-hopper-medium-v5'")
     # the queue that would make the next dataset tries once, then waits like any other
     q = tmp_path / "queue.txt"
@@ -244,7 +244,9 @@ def test_a_machine_that_does_not_reproduce_the_datasets_makes_none_and_trains_on
 def test_queue_data_first_makes_the_datasets_then_runs_the_queue_in_one_process(pipeline, monkeypatch, tmp_path):
     """The command line: ``queue --data-first [FILE]`` is the data job and then a queue, with one deadline."""
     steps = []
-    monkeypatch.setattr(pipeline, "data_for_queue", lambda path, until=None: steps.append(("data", path, until)))
+    status = ["made"]
+    monkeypatch.setattr(pipeline, "data_for_queue", lambda path, until=None: steps.append(("data", path, until))
+                        or status[0])
     monkeypatch.setattr(pipeline, "queue", lambda path, until=None, make_data=False: steps.append(
         ("queue", path, until, make_data)))
     monkeypatch.setenv("ZNSAC_UNTIL", "2026-12-18T13:30")
@@ -257,6 +259,10 @@ def test_queue_data_first_makes_the_datasets_then_runs_the_queue_in_one_process(
     steps.clear()
     pipeline.main(["queue", "--data-first"])
     assert [s[1] for s in steps] == [REPO / "study" / "queue.txt"] * 2
+    steps.clear()
+    status[0] = "refused"  # this machine refused a dataset: the queue makes none
+    pipeline.main(["queue", "--data-first", str(q)])
+    assert steps == [("data", q, until), ("queue", q, until, False)]
     with pytest.raises(SystemExit):
         pipeline.main(["queue", "a.txt", "b.txt"])
 
