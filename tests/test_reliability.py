@@ -86,17 +86,28 @@ def test_sigkill_at_random_points_always_resumes_identically(hopper_random, tmp_
     assert main(["train", *args, "--out", str(ref)]) == 0
     expected = _numbers(ref)
     fork = multiprocessing.get_context("fork")
+
+    def start(out: Path):
+        """A forked run, once it has begun to write (its config.json), and the time it began."""
+        proc = fork.Process(target=_train_quietly, args=(["train", *args, "--out", str(out)],))
+        proc.start()
+        deadline = time.time() + 60
+        while not (out / results.CONFIG_FILE).exists() and proc.is_alive() and time.time() < deadline:
+            time.sleep(0.01)
+        return proc, time.time()
+
+    # how long a forked run writes, uninterrupted: the kills are drawn within it (a fixed window let
+    # most runs finish first on a quiet machine, where a forked run takes about a second)
+    proc, began = start(tmp_path / "timed")
+    proc.join()
+    assert proc.exitcode == 0
+    span = time.time() - began
     rng = random.Random(0)
     killed_before_done = 0
     for trial in range(20):
         out = tmp_path / f"t{trial}"
-        proc = fork.Process(target=_train_quietly, args=(["train", *args, "--out", str(out)],))
-        proc.start()
-        # wait until the run has started writing, then kill after a random extra delay
-        deadline = time.time() + 60
-        while not (out / results.CONFIG_FILE).exists() and proc.is_alive() and time.time() < deadline:
-            time.sleep(0.01)
-        time.sleep(rng.uniform(0.0, 2.0))
+        proc, _ = start(out)
+        time.sleep(rng.uniform(0.0, 0.9 * span))
         proc.kill()
         proc.join()
         assert proc.exitcode in (0, -signal.SIGKILL), f"trial {trial}: the run failed (exit {proc.exitcode})"
