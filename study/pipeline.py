@@ -119,9 +119,16 @@ def _left_by_dataset(grid: str, datasets: list[str], algos: list[str]) -> dict[s
         return left
     runs = sweep.expand(grid, "reduced", REPO / "data" / "results", datasets=datasets, algos=algos or None)
     for r in runs:
-        if not sweep.is_finished(r.out) and sweep.same_run_elsewhere(r.out, r.config) is None:
+        if _is_left(r):
             left[r.dataset] += 1
     return left
+
+
+def _is_left(run) -> bool:
+    """Whether a grid run (``sweep.RunSpec``) is neither finished here nor finished in another grid."""
+    from znsac import sweep
+
+    return not sweep.is_finished(run.out) and sweep.same_run_elsewhere(run.out, run.config) is None
 
 
 def _runs_left(grid: str, datasets: list[str], algos: list[str]) -> int:
@@ -160,7 +167,7 @@ def ready_core_s(path: Path, native_bf16: bool, rates: dict | None = None) -> fl
         made, missing = _made_and_missing(grid, patterns)
         runs = sweep.expand(grid, "reduced", REPO / "data" / "results", datasets=made, algos=algos or None) if made else []
         for r in runs:
-            if r.out in seen or sweep.is_finished(r.out) or sweep.same_run_elsewhere(r.out, r.config) is not None:
+            if r.out in seen or not _is_left(r):
                 continue
             seen[r.out] = sweep.core_s_per_step(r.config, rates)[0] * max(0, r.config.steps - sweep.checkpoint_step(r.out))
         if missing and any(_left_by_dataset(grid, missing, algos).values()):
@@ -189,6 +196,11 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
     todo = _not_made(names)
     say(f"the queue needs {len(names)} datasets; {len(todo)} to make: {', '.join(todo) or 'none'}")
     cores = cores or len(os.sched_getaffinity(0))
+    rates = None
+    if until is not None:
+        from znsac import sweep
+
+        rates = sweep.measured_rates(REPO / "data" / "results", cpu=train.cpu_model())
     caches: dict[str, dict] = {}
     for i, name in enumerate(todo):
         if until is not None:
@@ -196,7 +208,7 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
             if left_s <= 0:
                 say(f"data stopped: past ZNSAC_UNTIL, {len(todo) - i} datasets not made")
                 return "late"
-            ready = ready_core_s(path, native)
+            ready = ready_core_s(path, native, rates)
             if ready >= cores * left_s:
                 say(f"data paused: the datasets made hold {ready / 3600:.1f} core-hours of runs, more than {cores} "
                     f"cores have before ZNSAC_UNTIL ({cores * left_s / 3600:.1f}); {len(todo) - i} not made")

@@ -247,7 +247,7 @@ def test_draw_comparison_puts_each_run_on_another_draw_beside_its_committed_twin
     assert cmp.effect == pytest.approx((30.0 + 29.5 + 31.0) / 3 - 28.0) and cmp.low < cmp.effect < cmp.high
     assert cmp.tasks == ["SAC-BC on znsac-hopper-medium-v5"]
     # and the study's own pages never see the other draw
-    assert all("variants" not in str(r.path) for r in book.find_study_runs(variant, [("sac_bc", "mean_abs")]))
+    assert book.find_study_runs(variant, [("sac_bc", "mean_abs"), ("td3_bc", "mean_abs")]) == []
 
 
 def test_a_run_found_twice_counts_once(tmp_path):

@@ -132,7 +132,7 @@ def test_the_data_job_begins_no_dataset_after_the_deadline(pipeline, monkeypatch
     monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: ["hopper-medium", "hopper-random",
                                                                           "walker2d-medium"])
     monkeypatch.setattr(pipeline, "_not_made", lambda names: names)
-    monkeypatch.setattr(pipeline, "ready_core_s", lambda path, native: 0.0)  # no work ready: only the clock stops it
+    monkeypatch.setattr(pipeline, "ready_core_s", lambda path, native, rates=None: 0.0)  # no work ready: only the clock stops it
     monkeypatch.setattr(generate, "make_dataset", make)
     monkeypatch.setattr(pipeline.time, "time", lambda: clock[0])
     said = []
@@ -159,7 +159,7 @@ def test_with_a_deadline_the_data_job_pauses_once_the_made_datasets_hold_the_ses
 
     monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: list(work))
     monkeypatch.setattr(pipeline, "_not_made", lambda names: [n for n in names if n not in made])
-    monkeypatch.setattr(pipeline, "ready_core_s", lambda path, native: sum(work[n] for n in made))
+    monkeypatch.setattr(pipeline, "ready_core_s", lambda path, native, rates=None: sum(work[n] for n in made))
     monkeypatch.setattr(generate, "make_dataset", make)
     monkeypatch.setattr(pipeline.time, "time", lambda: clock[0])
     said = []

@@ -300,6 +300,15 @@ def _ensure_runs(configs, out_root: Path, look_in, quiet: bool, same_run) -> lis
 SIDE_STUDY_FIELDS = ("auto_alpha", "alpha_init")
 
 
+def _on_other_draw(rec: results.RunRecord, entries: dict) -> bool:
+    """Whether ``rec`` trained on another draw of a dataset of the manifest ``entries``
+    (``generate.other_draw`` of its dataset's metadata against the entry of its dataset's name)."""
+    from znsac.generate import other_draw
+
+    metadata = rec.meta.get("dataset", {}).get("metadata", {})
+    return other_draw(metadata, entries.get(canonical_dataset(rec.config["dataset"])))
+
+
 def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str, str]],
                     datasets: Sequence[str] | None = None, rhos: Sequence[float] | None = None,
                     precision: str | None = "study", settings: dict | None = None) -> list[results.RunRecord]:
@@ -318,7 +327,7 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
     recipe, other arrays, as a machine that does not reproduce the committed dataset makes it) is
     never read: the study's cells hold the committed datasets' runs only."""
     from znsac.config import PRECISIONS
-    from znsac.generate import manifest_datasets, other_draw
+    from znsac.generate import manifest_datasets
 
     if precision not in (None, "study", *PRECISIONS):
         raise ConfigError(f"precision: {precision!r} is not one of study, {', '.join(PRECISIONS)} or None")
@@ -330,7 +339,7 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
     recs = []
     for rec in _finished([repo_path(results_dir)]):
         c = rec.config
-        if other_draw(rec.meta.get("dataset", {}).get("metadata", {}), entries.get(canonical_dataset(c["dataset"]))):
+        if _on_other_draw(rec, entries):
             continue
         if (canonical_algo(c["algo"], c["q_normalization"]), c["q_normalization"]) not in want:
             continue
@@ -981,11 +990,10 @@ def draw_comparison(variant_dir: str | os.PathLike = VARIANT_RESULTS, results_di
     hex digits of the dataset's ``array_hash``), dataset_return (its behaviour return), dataset_samples,
     cpu (``run_cpu``) and score (Table 1's statistic). ``comparison``: ``stats.compare`` of "the other
     draw scores higher", a cell (variant and dataset) for a task, or None where no cell has both."""
-    from znsac.generate import manifest_datasets, other_draw
+    from znsac.generate import manifest_datasets
 
     entries = manifest_datasets(MANIFEST)
-    other = [r for r in _finished([repo_path(variant_dir)])
-             if other_draw(r.meta.get("dataset", {}).get("metadata", {}), entries.get(canonical_dataset(r.config["dataset"])))]
+    other = [r for r in _finished([repo_path(variant_dir)]) if _on_other_draw(r, entries)]
     keys = {_identity_key(r.config) for r in other}
     variants = sorted({(r.config["algo"], r.config["q_normalization"]) for r in other})
     twins = [r for r in find_study_runs(results_dir, variants, sorted({canonical_dataset(r.config["dataset"]) for r in other}))
