@@ -17,8 +17,11 @@ order the queue needs them (``data_for_queue``); start the queues beside it, and
 datasets are made.
 
 A machine that does not reproduce the committed datasets (``generate.other_draw``: on the AMD EPYC of
-session 10, without AVX-512, MKL's matmuls draw other actions) gets no dataset: ``make_dataset`` refuses
-the first one it makes there, the data job stops, and the queues train nothing (the data chapter).
+sessions 10 and 11, without AVX-512, MKL's matmuls draw other actions) gets none of the kinds sampled from a
+policy (``generate.SAMPLED_KINDS``): ``make_dataset`` refuses the first one it makes there, the job does not
+try the others, and the queues train on the random and medium-replay datasets, which take no forward pass
+and which that machine reproduces (the data chapter). Where a random or medium-replay dataset is refused
+too, the data job stops and the queues train nothing.
 
 ``queue --data-first``: on a fresh 2-core machine, one core's job: it makes the queue's datasets, then
 becomes a queue. Start a plain ``queue`` beside it (it waits for the first dataset, minutes), and there are
@@ -62,6 +65,39 @@ def _not_made(names: list[str]) -> list[str]:
     made = generate.manifest_datasets()
     return [n for n in names if f"znsac-{n}-v5" not in made
             or not (generate.DEFAULT_DATASET_DIR / made[f"znsac-{n}-v5"]["file"]).is_file()]
+
+
+#: What this process has learnt that the machine does not reproduce (``make_dataset`` refused it): "sampled"
+#: after a dataset of a kind sampled from a policy (``generate.SAMPLED_KINDS``; its cause, the policy's forward
+#: pass, draws every such kind otherwise: the three tried in session 10 all were), "all" after any other.
+_refused: set[str] = set()
+
+
+def _makeable(names: list[str]) -> list[str]:
+    """Those of ``names`` (``hopper-medium``) that this process has not learnt this machine refuses (``_refused``)."""
+    from znsac import generate
+
+    if "all" in _refused:
+        return []
+    return [n for n in names if "sampled" not in _refused or n.split("-", 1)[1] not in generate.SAMPLED_KINDS]
+
+
+def _make(name: str, **kwargs) -> bool:
+    """``generate.make_dataset`` of ``name`` (``hopper-medium``); False where it is refused, which ``_refused``
+    then records (and says): the datasets this machine does not reproduce are not tried again."""
+    from znsac import generate
+    from znsac.errors import OtherDrawError
+
+    try:
+        generate.make_dataset(f"znsac-{name}-v5", progress=False, **kwargs)
+        return True
+    except OtherDrawError as e:
+        sampled = name.split("-", 1)[1] in generate.SAMPLED_KINDS
+        _refused.add("sampled" if sampled else "all")
+        say(f"refused: {e}")
+        say("no dataset sampled from a policy (medium, medium-expert, expert) is made here; random and "
+            "medium-replay still are" if sampled else "no dataset is made here")
+        return False
 
 
 def say(msg: str) -> None:
@@ -170,8 +206,8 @@ def ready_core_s(path: Path, native_bf16: bool, rates: dict | None = None) -> fl
             if r.out in seen or not _is_left(r):
                 continue
             seen[r.out] = sweep.core_s_per_step(r.config, rates)[0] * max(0, r.config.steps - sweep.checkpoint_step(r.out))
-        if missing and any(_left_by_dataset(grid, missing, algos).values()):
-            break
+        if missing and any(_left_by_dataset(grid, _makeable(missing), algos).values()):
+            break  # (a dataset this machine does not make holds up nothing: the line's made ones count, and on)
     return sum(seen.values())
 
 
@@ -186,10 +222,13 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
     process may use) busy until then, or once ``until`` has passed. A fresh machine makes its datasets
     again each session (about 36 min of a core for all twenty on the AMX machine, some 2 h on the AMD
     EPYC of session 10), and a dataset made for runs that a later session trains is made again there.
-    Returns ``"made"`` (every dataset the queue needs), ``"paused"`` (enough work made), ``"late"`` (past
-    ``until``) or ``"refused"`` (``make_dataset`` refused a dataset: this machine does not reproduce them)."""
-    from znsac import generate, train
-    from znsac.errors import DataError
+    A dataset that ``make_dataset`` refuses (this machine does not reproduce it) is not written, and those of
+    the same cause are not tried (``_make``): on an AMD EPYC without AVX-512 the first medium, expert or
+    medium-expert dataset is refused, and the random and medium-replay ones are made.
+    Returns ``"made"`` (every dataset the queue needs that this machine makes), ``"paused"`` (enough work made),
+    ``"late"`` (past ``until``) or ``"refused"`` (a random or medium-replay dataset was refused: this machine
+    makes none)."""
+    from znsac import train
 
     native = train.native_bf16("cpu")
     names = queue_datasets(path, native)
@@ -203,6 +242,8 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
         rates = sweep.measured_rates(REPO / "data" / "results", cpu=train.cpu_model())
     caches: dict[str, dict] = {}
     for i, name in enumerate(todo):
+        if name not in _makeable([name]):
+            continue
         if until is not None:
             left_s = until - time.time()
             if left_s <= 0:
@@ -215,14 +256,13 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
                 return "paused"
         task = name.split("-", 1)[0]
         say(f"making {name}")
-        try:
-            generate.make_dataset(f"znsac-{name}-v5", progress=False, _cache=caches.setdefault(task, {}))
-        except DataError as e:  # this machine does not reproduce the committed datasets: none will do
-            say(f"data stopped: {e}")
+        if not _make(name, _cache=caches.setdefault(task, {})) and "all" in _refused:
+            say("data stopped: this machine does not reproduce the committed datasets")
             return "refused"
         if not any(n.split("-", 1) in ([task, "medium"], [task, "expert"], [task, "medium-expert"]) for n in todo[i + 1:]):
             caches.pop(task, None)  # no later dataset of this task reuses its rollouts
-    say("the queue's datasets are made")
+    say("the queue's datasets are made" if "sampled" not in _refused
+        else "the queue's random and medium-replay datasets are made")
     return "made"
 
 
@@ -254,8 +294,8 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
     runs left waits for a dataset, the queue makes the first of them (in ``queue_datasets``' order) rather
     than wait: ``data_for_queue`` with a deadline leaves datasets unmade when the made ones hold enough
     work, and an estimate that proves long must not leave both cores waiting."""
-    from znsac import generate, train
-    from znsac.errors import ConfigError, DataError
+    from znsac import train
+    from znsac.errors import ConfigError
 
     native = train.native_bf16("cpu")
     if not native:
@@ -292,14 +332,10 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
                 say("queue done: no line has runs left" if until is None or not tried
                     else "queue done: no line has runs left that fit before ZNSAC_UNTIL")
                 return
-            unmade = _not_made(queue_datasets(path, native)) if make_data else []
+            unmade = _makeable(_not_made(queue_datasets(path, native))) if make_data else []
             if unmade:
                 say(f"queue: every line with runs left waits for a dataset; making {unmade[0]}")
-                try:
-                    generate.make_dataset(f"znsac-{unmade[0]}-v5", progress=False)
-                except DataError as e:
-                    say(f"queue: no more datasets made here: {e}")
-                    make_data = False
+                _make(unmade[0])
                 continue
             if waiting_for != "; ".join(waiting):
                 waiting_for = "; ".join(waiting)

@@ -15,7 +15,7 @@ import torch
 import znsac.generate as gen
 from znsac.config import Config
 from znsac.data import array_hash, load_d4rl
-from znsac.errors import ConfigError, DataError, RunError
+from znsac.errors import ConfigError, DataError, OtherDrawError, RunError
 from znsac.networks import TanhGaussianActor, make_generators
 
 torch.set_num_threads(1)
@@ -379,7 +379,7 @@ class TestMakeDataset:
         # as if the committed arrays had been made on a machine that draws otherwise
         gen.update_manifest(manifest, datasets={"znsac-hopper-random-v5": {**entry, "array_hash": "0" * 64}})
         before = (path.read_bytes(), manifest.read_bytes())
-        with pytest.raises(DataError, match=r"made here with array hash [0-9a-f]{12}, but .*manifest.json holds "
+        with pytest.raises(OtherDrawError, match=r"made here with array hash [0-9a-f]{12}, but .*manifest.json holds "
                                             r"000000000000 for the same recipe .* does not reproduce the committed "
                                             r"dataset; nothing was written"):
             gen.make_dataset("hopper-random", out_dir=tmp_path, size=500, progress=False, manifest=manifest)

@@ -187,6 +187,11 @@ def test_ready_work_counts_the_lines_up_to_the_first_that_waits_for_a_dataset(pi
     assert pipeline.ready_core_s(q, native_bf16=True, rates=rates) == pytest.approx(3_000 + 30_000 + 6_000)
     q.write_text("ablation hopper-medium td3_bc\n")  # nothing waits: every line counts
     assert pipeline.ready_core_s(q, native_bf16=True, rates=rates) == pytest.approx(2 * 3 * 1_000)
+    # a line that waits only for datasets this machine does not make (hopper-expert) holds up nothing
+    q.write_text("table1 hopper-medium,hopper-expert td3_bc\nablation hopper-medium td3_bc\n")
+    assert pipeline.ready_core_s(q, native_bf16=True, rates=rates) == pytest.approx(3_000)
+    pipeline._refused.add("sampled")
+    assert pipeline.ready_core_s(q, native_bf16=True, rates=rates) == pytest.approx(3_000 + 2 * 3 * 1_000)
 
 
 def test_a_queue_that_makes_data_makes_the_next_dataset_rather_than_wait(pipeline, monkeypatch, tmp_path):
@@ -205,30 +210,85 @@ def test_a_queue_that_makes_data_makes_the_next_dataset_rather_than_wait(pipelin
     assert calls == [("table1", ("hopper-medium",)), ("table1", ("walker2d-medium",))] and sleeps == []
 
 
-def test_a_machine_that_does_not_reproduce_the_datasets_makes_none_and_trains_on_none(pipeline, monkeypatch,
-                                                                                       tmp_path):
+def test_a_machine_that_does_not_reproduce_the_sampled_datasets_makes_only_random_and_medium_replay(
+        pipeline, monkeypatch, tmp_path):
+    """Session 10's AMD EPYC: its policy forward pass draws other actions, so medium, expert and medium-expert
+    are refused; random and medium-replay take none, and are made."""
     from znsac import generate
-    from znsac.errors import DataError
+    from znsac.errors import OtherDrawError
+
+    tries, made = [], []
+
+    def make(name, progress, _cache=None):
+        tries.append(name.removeprefix("znsac-").removesuffix("-v5"))
+        if tries[-1].split("-", 1)[1] in ("medium", "expert", "medium-expert"):
+            raise OtherDrawError(f"dataset {name!r}: made here with array hash 0123, ...: does not reproduce")
+        made.append(tries[-1])
+
+    monkeypatch.setattr(generate, "make_dataset", make)
+    wanted = ["hopper-medium", "hopper-random", "hopper-expert", "walker2d-medium-expert", "hopper-medium-replay"]
+    monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: wanted)
+    monkeypatch.setattr(pipeline, "_not_made", lambda names: [n for n in names if n not in made])
+    said = []
+    monkeypatch.setattr(pipeline, "say", said.append)
+    assert pipeline.data_for_queue(tmp_path / "q.txt") == "made"
+    # the first sampled one is tried and refused; the other two sampled ones are not tried
+    assert tries == ["hopper-medium", "hopper-random", "hopper-medium-replay"]
+    assert made == ["hopper-random", "hopper-medium-replay"]
+    assert any(m.startswith("refused: dataset 'znsac-hopper-medium-v5'") for m in said)
+    assert said[-1] == "the queue's random and medium-replay datasets are made"
+    # a queue that makes data learns the same: it tries hopper-medium once, then makes walker2d-random
+    q = tmp_path / "queue.txt"
+    q.write_text("table1 hopper-medium a\ntable1 walker2d-random a\n")
+    tries.clear()
+    fresh = importlib.util.module_from_spec(SPEC)
+    SPEC.loader.exec_module(fresh)  # another process: it has learnt nothing yet
+    monkeypatch.setattr(fresh, "say", said.append)
+    status = {"hopper-medium": False, "walker2d-random": False}
+    calls, sleeps = fake_study(fresh, monkeypatch, status, {("table1", "hopper-medium"): 3,
+                                                            ("table1", "walker2d-random"): 3})
+    monkeypatch.setattr(fresh, "queue_datasets", lambda path, native: list(status))
+    monkeypatch.setattr(fresh, "_not_made", lambda names: [n for n in names if not status[n]])
+    monkeypatch.setattr(generate, "make_dataset", lambda name, progress: make(name, progress) or status.__setitem__(
+        name.removeprefix("znsac-").removesuffix("-v5"), True))
+
+    class Waited(Exception):
+        pass
+
+    def sleep(s):  # only hopper-medium is left, and no one makes it: stop the test there
+        raise Waited
+
+    monkeypatch.setattr(fresh.time, "sleep", sleep)
+    with pytest.raises(Waited):
+        fresh.queue(q, make_data=True)
+    assert tries == ["hopper-medium", "walker2d-random"] and calls == [("table1", ("walker2d-random",))]
+
+
+def test_a_machine_that_refuses_a_random_dataset_makes_none_and_trains_on_none(pipeline, monkeypatch, tmp_path):
+    from znsac import generate
+    from znsac.errors import DataError, OtherDrawError
 
     tries = []
 
     def make(name, progress, _cache=None):
         tries.append(name)
-        raise DataError(f"dataset {name!r}: made here with array hash 0123, ...: does not reproduce")
+        raise OtherDrawError(f"dataset {name!r}: made here with array hash 0123, ...: does not reproduce")
 
     monkeypatch.setattr(generate, "make_dataset", make)
-    monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: ["hopper-medium", "hopper-random"])
+    monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: ["hopper-random", "hopper-medium-replay"])
     monkeypatch.setattr(pipeline, "_not_made", lambda names: names)
     said = []
     monkeypatch.setattr(pipeline, "say", said.append)
     assert pipeline.data_for_queue(tmp_path / "q.txt") == "refused"
-    assert tries == ["znsac-hopper-medium-v5"] and said[-1].startswith("data stopped: dataset 'znsac-hopper-medium-v5'")
+    assert tries == ["znsac-hopper-random-v5"] and said[-2] == "no dataset is made here"
+    assert said[-1] == "data stopped: this machine does not reproduce the committed datasets"
     # the queue that would make the next dataset tries once, then waits like any other
     q = tmp_path / "queue.txt"
-    q.write_text("table1 hopper-medium a\n")
-    calls, sleeps = fake_study(pipeline, monkeypatch, {"hopper-medium": False}, {("table1", "hopper-medium"): 3})
+    q.write_text("table1 hopper-random a\n")
+    calls, sleeps = fake_study(pipeline, monkeypatch, {"hopper-random": False}, {("table1", "hopper-random"): 3})
     monkeypatch.setattr(pipeline, "_not_made", lambda names: names)
     monkeypatch.setattr(pipeline.time, "time", lambda: 0.0)
+
     class Waited(Exception):
         pass
 
@@ -238,7 +298,16 @@ def test_a_machine_that_does_not_reproduce_the_datasets_makes_none_and_trains_on
     monkeypatch.setattr(pipeline.time, "sleep", sleep)
     with pytest.raises(Waited):
         pipeline.queue(q, make_data=True)
-    assert len(tries) == 2 and calls == [] and any(m.startswith("queue: no more datasets made here") for m in said)
+    assert len(tries) == 1 and calls == []  # this process had learnt it: not tried again
+    # any other DataError (a missing behaviour file, say) is no verdict on the machine: it is raised
+    monkeypatch.setattr(generate, "make_dataset", lambda name, progress, _cache=None: (_ for _ in ()).throw(
+        DataError("behaviour policy missing: data/behaviour/hopper/medium.npz not found")))
+    fresh = importlib.util.module_from_spec(SPEC)
+    SPEC.loader.exec_module(fresh)
+    monkeypatch.setattr(fresh, "queue_datasets", lambda path, native: ["hopper-medium"])
+    monkeypatch.setattr(fresh, "_not_made", lambda names: names)
+    with pytest.raises(DataError, match="medium.npz not found"):
+        fresh.data_for_queue(tmp_path / "q.txt")
 
 
 def test_queue_data_first_makes_the_datasets_then_runs_the_queue_in_one_process(pipeline, monkeypatch, tmp_path):

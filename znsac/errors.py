@@ -15,3 +15,8 @@ class ConfigError(ZnsacError, ValueError):
 
 class RunError(ZnsacError):
     """A run cannot go on: a refused overwrite, a non-finite loss, a failed write."""
+
+
+class OtherDrawError(DataError):
+    """A dataset made here has a manifest entry's recipe but other arrays: this machine does not reproduce
+    the committed dataset (``znsac.generate.other_draw``), and nothing was written."""

@@ -61,7 +61,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from znsac.errors import ConfigError, DataError, RunError
+from znsac.errors import ConfigError, DataError, OtherDrawError, RunError
 from znsac.evaluate import LockstepEnvs, actor_act_fn, evaluate_policy
 from znsac.networks import TanhGaussianActor, make_generators, tanh_gaussian_log_prob
 from znsac.results import hold_lock, try_lock
@@ -76,6 +76,11 @@ DEFAULT_MANIFEST = ROOT / "data" / "manifest.json"
 
 #: Kinds that need behaviour policies, and the index each kind mixes into its episode seeds.
 POLICY_KINDS = ("medium", "medium-replay", "medium-expert", "expert")
+#: Kinds whose actions the behaviour policy's forward pass samples while the dataset is made: the part that
+#: depends on the machine (MKL picks its matmul code by CPU: ``_check_reproduced``). Random (numpy's uniform
+#: draws) and medium-replay (the stored actions, re-simulated) take no forward pass, and an AMD EPYC without
+#: AVX-512 reproduces them (sessions 10 and 11).
+SAMPLED_KINDS = ("medium", "medium-expert", "expert")
 _KIND_INDEX = {"random": 0, "medium": 1, "medium-replay": 2, "medium-expert": 3, "expert": 4}
 _SEED_TAG = 0x7A6E5AC  # "znsac"
 
@@ -1545,7 +1550,7 @@ def _check_reproduced(name: str, meta: Mapping[str, Any], entry: Mapping[str, An
     from znsac.train import cpu_flags, cpu_model
 
     isa = "with AVX-512" if "avx512f" in cpu_flags() else "without AVX-512"
-    raise DataError(f"dataset {name!r}: made here with array hash {meta['array_hash'][:12]}, but {manifest} "
+    raise OtherDrawError(f"dataset {name!r}: made here with array hash {meta['array_hash'][:12]}, but {manifest} "
                     f"holds {entry['array_hash'][:12]} for the same recipe and behaviour files: this machine "
                     f"({cpu_model()}, {isa}) does not reproduce the committed dataset; nothing was written")
 
