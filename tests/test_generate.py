@@ -396,6 +396,23 @@ class TestMakeDataset:
         np.testing.assert_array_equal(np.flatnonzero(arrays["timeouts"]), [999, 1999])
         assert not arrays["terminals"].any()
 
+    def test_only_the_sampled_kinds_evaluate_a_policy(self, behaviour, datasets, monkeypatch):
+        """``SAMPLED_KINDS`` is what the data job trusts on a machine whose matmuls differ (the AMD EPYC of
+        session 10): the other kinds must make the same arrays with no policy evaluated at all."""
+        def no_policy(*args, **kwargs):
+            raise AssertionError("a policy was evaluated")
+
+        monkeypatch.setattr(TanhGaussianActor, "distribution", no_policy)
+        monkeypatch.setattr(TanhGaussianActor, "forward", no_policy)
+        for kind in KINDS:
+            make = lambda: gen.generate_arrays(f"hopper-{kind}", size=SIZE, seed=0,  # noqa: E731
+                                               behaviour_dir=behaviour["dir"], n_envs=3)
+            if kind in gen.SAMPLED_KINDS:
+                with pytest.raises(AssertionError, match="a policy was evaluated"):
+                    make()
+            else:
+                assert make()[1]["array_hash"] == datasets["raw"][kind].metadata["array_hash"]
+
     def test_qpos_is_the_state_before_the_action(self, datasets):
         raw = datasets["raw"]["random"]
         env = gen.LockstepEnvs("Hopper-v5", 1)
