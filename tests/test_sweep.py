@@ -348,13 +348,14 @@ def test_until_defers_what_would_end_too_late_and_splits_a_stack_that_does_not_f
     runs = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-random", algos="td3_bc", seeds="0,1",
                         data_dir=data_dir, overrides={"hidden": 32, "batch_size": 64, "steps": 60, "eval_every": 0})
     key = sweep._rate_key(runs[0].config.to_dict())
-    # each run: 60 steps x 1 s = 60 s by estimate, 72 s with the margin
-    past = sweep.run_sweep(runs, workers=1, until=time.time() - 1, rates={key: 1.0}, log=lambda m: None)
+    # each run: 60 steps x 10 s = 600 s by estimate, 720 s with the margin (a run takes seconds: the estimate
+    # is large so that the first run may take up to 280 s, on a loaded machine, and the second still fit)
+    past = sweep.run_sweep(runs, workers=1, until=time.time() - 1, rates={key: 10.0}, log=lambda m: None)
     assert sorted(past.deferred) == sorted(r.name for r in runs) and past.done == [] and past.ok
     assert all(not sweep.read_attempts(r.out) for r in runs)  # never started
     logs = []
-    split = sweep.run_sweep(runs, workers=1, until=time.time() + 100, rates={key: 1.0}, log=logs.append)
-    # the stack of 2 (144 s) does not fit in 100 s: one run starts, the other after it, when 72 s still fit
+    split = sweep.run_sweep(runs, workers=1, until=time.time() + 1000, rates={key: 10.0}, log=logs.append)
+    # the stack of 2 (1,440 s) does not fit in 1,000 s: one run starts, the other after it, when 720 s still fit
     assert sorted(split.done) == sorted(r.name for r in runs) and split.deferred == []
     assert [len(a["group"]) for r in runs for a in sweep.read_attempts(r.out) if a["event"] == "start"] == [1, 1]
     assert any("1 of a stack of 2 would end after --until" in m for m in logs)
