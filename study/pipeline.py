@@ -256,9 +256,12 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
                 return "paused"
         task = name.split("-", 1)[0]
         say(f"making {name}")
-        if not _make(name, _cache=caches.setdefault(task, {})) and "all" in _refused:
-            say("data stopped: this machine does not reproduce the committed datasets")
-            return "refused"
+        if not _make(name, _cache=caches.setdefault(task, {})):
+            if "all" in _refused:
+                say("data stopped: this machine does not reproduce the committed datasets")
+                return "refused"
+            caches.pop(task, None)  # rollouts of a draw this machine does not reproduce: of no later use
+            continue
         if not any(n.split("-", 1) in ([task, "medium"], [task, "expert"], [task, "medium-expert"]) for n in todo[i + 1:]):
             caches.pop(task, None)  # no later dataset of this task reuses its rollouts
     say("the queue's datasets are made" if "sampled" not in _refused
