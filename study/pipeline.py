@@ -73,13 +73,18 @@ def _not_made(names: list[str]) -> list[str]:
 _refused: set[str] = set()
 
 
-def _makeable(names: list[str]) -> list[str]:
-    """Those of ``names`` (``hopper-medium``) that this process has not learnt this machine refuses (``_refused``)."""
+def _sampled(name: str) -> bool:
+    """Whether dataset ``name`` (``hopper-medium``) is of a kind sampled from a policy (``generate.SAMPLED_KINDS``)."""
     from znsac import generate
 
+    return name.split("-", 1)[1] in generate.SAMPLED_KINDS
+
+
+def _makeable(names: list[str]) -> list[str]:
+    """Those of ``names`` (``hopper-medium``) that this process has not learnt this machine refuses (``_refused``)."""
     if "all" in _refused:
         return []
-    return [n for n in names if "sampled" not in _refused or n.split("-", 1)[1] not in generate.SAMPLED_KINDS]
+    return [n for n in names if "sampled" not in _refused or not _sampled(n)]
 
 
 def _make(name: str, **kwargs) -> bool:
@@ -92,7 +97,7 @@ def _make(name: str, **kwargs) -> bool:
         generate.make_dataset(f"znsac-{name}-v5", progress=False, **kwargs)
         return True
     except OtherDrawError as e:
-        sampled = name.split("-", 1)[1] in generate.SAMPLED_KINDS
+        sampled = _sampled(name)
         _refused.add("sampled" if sampled else "all")
         say(f"refused: {e}")
         say("no dataset sampled from a policy (medium, medium-expert, expert) is made here; random and "
@@ -262,7 +267,7 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
                 return "refused"
             caches.pop(task, None)  # rollouts of a draw this machine does not reproduce: of no later use
             continue
-        if not any(n.split("-", 1) in ([task, "medium"], [task, "expert"], [task, "medium-expert"]) for n in todo[i + 1:]):
+        if not any(n.split("-", 1)[0] == task and _sampled(n) for n in todo[i + 1:]):
             caches.pop(task, None)  # no later dataset of this task reuses its rollouts
     say("the queue's datasets are made" if "sampled" not in _refused
         else "the queue's random and medium-replay datasets are made")
