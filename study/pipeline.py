@@ -76,8 +76,9 @@ _refused: set[str] = set()
 def _sampled(name: str) -> bool:
     """Whether dataset ``name`` (``hopper-medium``) is of a kind sampled from a policy (``generate.SAMPLED_KINDS``)."""
     from znsac import generate
+    from znsac.data import parse_dataset_name
 
-    return name.split("-", 1)[1] in generate.SAMPLED_KINDS
+    return parse_dataset_name(name).kind in generate.SAMPLED_KINDS
 
 
 def _makeable(names: list[str]) -> list[str]:
