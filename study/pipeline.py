@@ -41,7 +41,9 @@ With ``ZNSAC_UNTIL`` set (``+170m`` or an ISO time, UTC: ``znsac.sweep.parse_unt
 start) every sweep gets ``--until``: it starts only the stacks expected to finish by then and defers the
 rest, and the queue ends when that time has passed or no line has a run that fits. On a CPU without native
 bf16 (``znsac.train.native_bf16``: bf16 is emulated there, slower than fp32) a bf16 twin line runs its fp32
-grid and a ``bf16_check`` line is skipped (``grid_here``).
+grid and a ``bf16_check`` line is skipped (``grid_here``). On an AMD CPU the sweeps preload
+``study/mkl_intel_cpu.c`` (``mkl_intel_path``; ``ZNSAC_MKL_INTEL_PATH=0`` turns it off), so that torch's MKL
+runs its Intel kernels there; each run's attempt log records the preload. The data job never preloads it.
 """
 
 from __future__ import annotations
@@ -136,6 +138,57 @@ def data(tasks: list[str]) -> None:
 
 
 POLL_S = 120
+
+#: The C source of the preload that gives MKL its Intel kernels on an AMD CPU (its comment says why and what it
+#: measured); ``mkl_intel_path`` builds it under ``$ZNSAC_RUNS/lib``.
+MKL_INTEL_CPU_C = REPO / "study" / "mkl_intel_cpu.c"
+
+#: Run under the preload before it is used: MKL's fp32 products (a BCQ decoder's shape, and a stacked one) against
+#: numpy's float64 product of the same numbers.
+_MKL_CHECK = """
+import numpy as np, torch
+torch.manual_seed(0)
+a, w = torch.randn(2, 2560, 750), torch.randn(2, 750, 300)
+ref = np.matmul(a.double().numpy(), w.double().numpy())
+tol = 1e-4 * np.abs(ref).max()
+for name, got, want in (("bmm", torch.bmm(a, w), ref), ("matmul", a[0] @ w[0], ref[0])):
+    err = np.abs(got.double().numpy() - want).max()
+    assert err < tol, f"MKL's {name} is off by {err:.3g} (tolerance {tol:.3g})"
+"""
+
+
+def mkl_intel_path(cpuinfo: str | None = None, lib_dir: Path | None = None) -> str | None:
+    """On an AMD CPU, ``study/mkl_intel_cpu.c`` built as a shared library (under ``lib_dir``, default
+    ``$ZNSAC_RUNS/lib``; rebuilt when the source is newer) for the queue's sweeps to preload (``LD_PRELOAD``):
+    torch's MKL then runs its Intel kernels there, 6-15% faster per step on the AMD EPYC of session 13 (the C
+    file's comment). Before it is returned, a Python under the preload checks MKL's products (``_MKL_CHECK``).
+
+    ``None`` (and MKL as it is) on any other vendor (``train.cpu_vendor`` of ``cpuinfo``), with
+    ``ZNSAC_MKL_INTEL_PATH=0``, or where the library cannot be built or fails the check (said, one line)."""
+    from znsac import train
+
+    if os.environ.get("ZNSAC_MKL_INTEL_PATH", "1") == "0" or train.cpu_vendor(cpuinfo) != "AuthenticAMD":
+        return None
+    lib_dir = Path(lib_dir) if lib_dir is not None else RUNS / "lib"
+    lib = lib_dir / "mkl_intel_cpu.so"
+    try:
+        if not lib.is_file() or lib.stat().st_mtime < MKL_INTEL_CPU_C.stat().st_mtime:
+            lib_dir.mkdir(parents=True, exist_ok=True)
+            tmp = lib_dir / f".mkl_intel_cpu.{os.getpid()}.so"
+            subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-o", str(tmp), str(MKL_INTEL_CPU_C)],
+                           check=True, capture_output=True, text=True)
+            os.replace(tmp, lib)
+        check = subprocess.run([sys.executable, "-c", _MKL_CHECK], capture_output=True, text=True, timeout=600,
+                               env={**os.environ, "LD_PRELOAD": str(lib)})
+    except (OSError, subprocess.SubprocessError) as e:
+        detail = getattr(e, "stderr", None) or e
+        say(f"MKL keeps its code for non-Intel CPUs: {MKL_INTEL_CPU_C} was not built ({str(detail).strip()})")
+        return None
+    if check.returncode != 0:
+        last = (check.stderr.strip().splitlines() or ["no output"])[-1]
+        say(f"MKL keeps its code for non-Intel CPUs: under the preload of {lib} its products failed the check ({last})")
+        return None
+    return str(lib)
 
 
 def _named(grid: str, pattern_list: str) -> list[str]:
@@ -312,6 +365,11 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
             "bf16 twin grids run as their fp32 grids, bf16_check lines are skipped")
     tried: set[tuple] = set()
     waiting_for: str | None = None
+    env = dict(os.environ)
+    preload = mkl_intel_path()
+    if preload:
+        env["LD_PRELOAD"] = ":".join(p for p in (preload, env.get("LD_PRELOAD")) if p)
+        say(f"queue: the sweeps preload {preload}: MKL's Intel kernels on this AMD CPU ({MKL_INTEL_CPU_C.name})")
     if until is not None:
         say(f"queue: starting only what should finish by {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime(until))}")
     while True:
@@ -358,7 +416,7 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
                ",".join(made), "--workers", "1", "--results", "data/results"] + (["--algos", ",".join(algos)] if algos else [])
         if until is not None:
             cmd += ["--until", time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(until))]
-        code = subprocess.call(cmd, cwd=REPO, stdin=subprocess.DEVNULL)
+        code = subprocess.call(cmd, cwd=REPO, stdin=subprocess.DEVNULL, env=env)
         left = _runs_left(grid, made, algos)
         say(f"sweep {line}: exit {code}, {left} runs left")
         if left:

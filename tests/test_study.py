@@ -1,6 +1,7 @@
 """study/pipeline.py's queue: the order it runs lines in, what it skips and when it stops (all I/O faked)."""
 
 import importlib.util
+import shutil
 from pathlib import Path
 
 import pytest
@@ -17,6 +18,7 @@ def pipeline(monkeypatch):
     SPEC.loader.exec_module(mod)
     monkeypatch.setattr(mod, "say", lambda msg: None)
     monkeypatch.setattr(train, "native_bf16", lambda device="cpu", cpuinfo=None: True)  # whatever this CPU is
+    monkeypatch.setattr(mod, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: None)  # nothing built or preloaded
     return mod
 
 
@@ -244,6 +246,7 @@ def test_a_machine_that_does_not_reproduce_the_sampled_datasets_makes_only_rando
     fresh = importlib.util.module_from_spec(SPEC)
     SPEC.loader.exec_module(fresh)  # another process: it has learnt nothing yet
     monkeypatch.setattr(fresh, "say", said.append)
+    monkeypatch.setattr(fresh, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: None)
     status = {"hopper-medium": False, "walker2d-random": False}
     calls, sleeps = fake_study(fresh, monkeypatch, status, {("table1", "hopper-medium"): 3,
                                                             ("table1", "walker2d-random"): 3})
@@ -476,3 +479,65 @@ def test_the_committed_queue_names_only_real_grids_datasets_and_algorithms(pipel
         for p in patterns.split(","):
             assert any(pipeline.fnmatch.fnmatch(n, p) for n in g.datasets), (grid, p)
         assert set(algos) <= set(sweep.run_algos(g)), (grid, algos)
+
+
+AMD = "vendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC\n"
+
+
+@pytest.fixture
+def real_mkl_intel_path(monkeypatch):
+    """The pipeline module with its own ``mkl_intel_path`` (the ``pipeline`` fixture fakes it) and what it says."""
+    mod = importlib.util.module_from_spec(SPEC)
+    SPEC.loader.exec_module(mod)
+    said = []
+    monkeypatch.setattr(mod, "say", said.append)
+    monkeypatch.delenv("ZNSAC_MKL_INTEL_PATH", raising=False)
+    return mod, said
+
+
+def test_mkl_intel_path_is_built_and_checked_only_on_an_amd_cpu(real_mkl_intel_path, monkeypatch, tmp_path):
+    mod, said = real_mkl_intel_path
+    assert mod.mkl_intel_path("vendor_id\t: GenuineIntel\n", lib_dir=tmp_path / "intel") is None
+    monkeypatch.setenv("ZNSAC_MKL_INTEL_PATH", "0")
+    assert mod.mkl_intel_path(AMD, lib_dir=tmp_path / "off") is None
+    assert not (tmp_path / "intel").exists() and not (tmp_path / "off").exists() and said == []  # nothing built
+    monkeypatch.delenv("ZNSAC_MKL_INTEL_PATH")
+    if shutil.which("gcc") is None:
+        pytest.skip("no gcc to build study/mkl_intel_cpu.c")
+    lib = mod.mkl_intel_path(AMD, lib_dir=tmp_path / "amd")  # built, and MKL's products pass under it
+    assert lib == str(tmp_path / "amd" / "mkl_intel_cpu.so") and Path(lib).is_file() and said == []
+    assert sorted(p.name for p in (tmp_path / "amd").iterdir()) == ["mkl_intel_cpu.so"]  # no temporary left
+
+
+def test_mkl_intel_path_that_cannot_be_built_or_fails_its_check_is_not_used(real_mkl_intel_path, monkeypatch,
+                                                                           tmp_path):
+    mod, said = real_mkl_intel_path
+
+    def no_gcc(cmd, **kw):
+        raise FileNotFoundError(2, "No such file or directory", cmd[0])
+
+    monkeypatch.setattr(mod.subprocess, "run", no_gcc)
+    assert mod.mkl_intel_path(AMD, lib_dir=tmp_path) is None
+    assert len(said) == 1 and said[0].startswith("MKL keeps its code for non-Intel CPUs") and "gcc" in said[0]
+
+    (tmp_path / "mkl_intel_cpu.so").write_bytes(b"")  # built already (newer than the source)
+    monkeypatch.setattr(mod.subprocess, "run",
+                        lambda cmd, **kw: mod.subprocess.CompletedProcess(cmd, 1, "", "AssertionError: MKL's bmm is off"))
+    assert mod.mkl_intel_path(AMD, lib_dir=tmp_path) is None
+    assert "failed the check (AssertionError: MKL's bmm is off)" in said[1]
+
+
+def test_the_queue_preloads_mkl_intel_path_into_its_sweeps(pipeline, monkeypatch, tmp_path):
+    q = tmp_path / "queue.txt"
+    q.write_text("table1 hopper-medium a\n")
+    calls, _ = fake_study(pipeline, monkeypatch, {"hopper-medium": True}, {("table1", "hopper-medium"): 3})
+    envs = []
+    monkeypatch.setattr(pipeline.subprocess, "call", lambda cmd, **kw: envs.append(kw["env"]) or 0)
+    monkeypatch.setattr(pipeline, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: "/lib/mkl_intel_cpu.so")
+    monkeypatch.setenv("LD_PRELOAD", "/lib/other.so")
+    pipeline.queue(q)
+    assert envs[0]["LD_PRELOAD"] == "/lib/mkl_intel_cpu.so:/lib/other.so"  # the sweep's, with what was there
+    monkeypatch.setattr(pipeline, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: None)
+    monkeypatch.delenv("LD_PRELOAD")
+    pipeline.queue(q)
+    assert "LD_PRELOAD" not in envs[-1]

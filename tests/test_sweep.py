@@ -285,6 +285,19 @@ def test_compute_left_uses_the_measured_speed_of_long_attempts(tmp_path):
     assert st.rate_source == "measured" and st.cpu_hours_left == pytest.approx(0.02 * 100_000 / 3600)
 
 
+def test_an_attempt_records_a_preload_that_changes_its_numbers(tmp_path, monkeypatch):
+    """study/mkl_intel_cpu.c, preloaded by the queue on an AMD CPU, changes MKL's sums: the attempt says so."""
+    (run,) = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-random", algos="td3_bc", seeds="0")
+    cfg = Config.from_dict({**run.config.to_dict(), "dataset": str(tmp_path / "missing.hdf5")})
+    payload = {"runs": [{"name": run.name, "out": str(run.out), "config": cfg.to_dict()}], "backend": "local"}
+    monkeypatch.delenv("LD_PRELOAD", raising=False)
+    assert [o["status"] for o in sweep.run_group(payload)] == ["failed"]  # no such dataset: fails at once
+    monkeypatch.setenv("LD_PRELOAD", "/root/znsac_runs/lib/mkl_intel_cpu.so")
+    sweep.run_group(payload)
+    starts = [a for a in sweep.read_attempts(run.out) if a["event"] == "start"]
+    assert [a.get("ld_preload") for a in starts] == [None, "/root/znsac_runs/lib/mkl_intel_cpu.so"]
+
+
 def test_measured_rates_for_one_cpu_take_its_own_and_scale_the_others_by_its_ratio(tmp_path):
     """A deadline on a slower machine must not be estimated at a faster machine's speed."""
     runs = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium", algos="sac_bc,td3_bc,bcq",

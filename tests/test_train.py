@@ -174,6 +174,7 @@ def test_record_from_before_a_new_field_is_the_same_run():
 
 
 CPUINFO = """processor\t: 0
+vendor_id\t: GenuineIntel
 model name\t: Intel(R) Xeon(R) Processor @ 2.00GHz
 flags\t\t: fpu sse2 avx2 fma avx512f avx512bw avx512vl{extra} arch_capabilities
 """
@@ -187,6 +188,9 @@ def test_native_bf16_reads_the_cpu_flags_and_the_model_name():
     assert not trainer.native_bf16("cpu", "")  # nothing to read: not native
     assert trainer.cpu_model(CPUINFO.format(extra="")) == "Intel(R) Xeon(R) Processor @ 2.00GHz"
     assert trainer.cpu_model("") == "unknown"
+    assert trainer.cpu_vendor(CPUINFO.format(extra="")) == "GenuineIntel"
+    assert trainer.cpu_vendor("vendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC\n") == "AuthenticAMD"
+    assert trainer.cpu_vendor("") == "unknown"
 
 
 def test_a_bf16_run_on_a_cpu_without_native_bf16_warns_that_it_is_slower(monkeypatch, tmp_path):

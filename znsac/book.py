@@ -1020,11 +1020,21 @@ def draw_comparison(variant_dir: str | os.PathLike = VARIANT_RESULTS, results_di
 
 def run_cpu(rec: results.RunRecord) -> str:
     """The CPU model that a run's last finished attempt ran on (its ``end`` line's ``cpu`` in the sweep's
-    attempt log), or "not recorded" (a run outside a sweep, or a line older than the field)."""
+    attempt log), or "not recorded" (a run outside a sweep, or a line older than the field). Where an attempt
+    preloaded ``study/mkl_intel_cpu.c`` (MKL's Intel kernels on an AMD CPU: its ``start`` line's
+    ``ld_preload``), that is said, with "part of the run" where an attempt from step 0 did not."""
     from znsac import sweep
 
-    ends = [a for a in sweep.read_attempts(rec.path) if a.get("event") == "end" and a.get("status") == "done"]
-    return ends[-1].get("cpu", "not recorded") if ends else "not recorded"
+    attempts = sweep.read_attempts(rec.path)
+    ends = [a for a in attempts if a.get("event") == "end" and a.get("status") == "done"]
+    if not ends:
+        return "not recorded"
+    cpu = ends[-1].get("cpu", "not recorded")
+    preloaded = [a for a in attempts if a.get("event") == "start" and "mkl_intel_cpu" in a.get("ld_preload", "")]
+    if preloaded:
+        cpu += ", MKL's Intel kernels" + ("" if min(a.get("from_step", 0) for a in preloaded) == 0
+                                          else " (part of the run)")
+    return cpu
 
 
 def compute_table(records: Sequence[results.RunRecord]) -> pd.DataFrame:

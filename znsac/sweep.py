@@ -714,7 +714,9 @@ def run_group(payload: dict) -> list[dict]:
             _append_attempt(Path(r["out"]), {
                 "event": "start", "id": attempt_id, "attempt": attempt, "time": _now(), "host": host, "pid": pid,
                 "backend": payload.get("backend"), "from_step": from_steps[r["name"]],
-                "group": [x["name"] for x in todo]})
+                "group": [x["name"] for x in todo],
+                # a preload changes the numbers (study/mkl_intel_cpu.c: MKL's Intel kernels on an AMD CPU)
+                **({"ld_preload": os.environ["LD_PRELOAD"]} if os.environ.get("LD_PRELOAD") else {})})
         t0, c0 = time.perf_counter(), time.process_time()
         try:
             records = train_many([Config.from_dict(r["config"]) for r in todo], [Path(r["out"]) for r in todo],

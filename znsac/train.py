@@ -68,12 +68,22 @@ def _cpuinfo(cpuinfo: str | None) -> str:
         return ""
 
 
-def cpu_model(cpuinfo: str | None = None) -> str:
-    """The CPU's model name (``/proc/cpuinfo``, or ``cpuinfo``'s text), "unknown" where none is given."""
+def _cpuinfo_field(field: str, cpuinfo: str | None) -> str:
     for line in _cpuinfo(cpuinfo).splitlines():
-        if line.startswith("model name"):
+        if line.startswith(field):
             return line.split(":", 1)[1].strip()
     return "unknown"
+
+
+def cpu_model(cpuinfo: str | None = None) -> str:
+    """The CPU's model name (``/proc/cpuinfo``, or ``cpuinfo``'s text), "unknown" where none is given."""
+    return _cpuinfo_field("model name", cpuinfo)
+
+
+def cpu_vendor(cpuinfo: str | None = None) -> str:
+    """The CPU's vendor (``AuthenticAMD``, ``GenuineIntel``; ``/proc/cpuinfo`` or ``cpuinfo``'s text), "unknown"
+    where none is given."""
+    return _cpuinfo_field("vendor_id", cpuinfo)
 
 
 def cpu_flags(cpuinfo: str | None = None) -> set[str]:
