@@ -5,8 +5,10 @@
  * through libtorch_cpu.so's PLT (objdump -R lists a JUMP_SLOT for it), so a preloaded definition
  * replaces it; MKL still picks among its kernels by the CPU's own feature flags (cpuid), so an AVX2
  * CPU gets the AVX2 kernels. Measured on the AMD EPYC of sessions 10-13 (Zen 3, AVX2, no AVX-512),
- * one thread: a 2560 x 750 @ 750 x 750 fp32 product (BCQ's decoder on its 10 samples of every next
- * state) 44.0 ms -> 32.7 ms; a BCQ step 133 -> 113 ms; TD3-BC, SAC-BC and ZNSAC-BC steps 6-11%.
+ * one thread, beside other jobs: a 2560 x 750 @ 750 x 750 fp32 product (BCQ's decoder on its 10 samples
+ * of every next state) 44.0 ms -> 32.7 ms; a BCQ step 133 -> 113 ms. In the study's runs (session 13,
+ * beside one other training job; core-seconds per run-step, sweep_attempts.jsonl): ZNSAC-BC 10.6 ms at
+ * K = 3 (13.8 at K = 4 and 15.3-19.0 at K = 1 without it), TD3-BC 7.0 ms at K = 4 (8.5 at K = 5).
  *
  * The sums come out in another order, so a run trained with it is not bit-equal to one trained
  * without it on the same machine (its sweep_attempts.jsonl records the preload). It is never used to

@@ -160,8 +160,8 @@ for name, got, want in (("bmm", torch.bmm(a, w), ref), ("matmul", a[0] @ w[0], r
 def mkl_intel_path(cpuinfo: str | None = None, lib_dir: Path | None = None) -> str | None:
     """On an AMD CPU, ``study/mkl_intel_cpu.c`` built as a shared library (under ``lib_dir``, default
     ``$ZNSAC_RUNS/lib``; rebuilt when the source is newer) for the queue's sweeps to preload (``LD_PRELOAD``):
-    torch's MKL then runs its Intel kernels there, 6-15% faster per step on the AMD EPYC of session 13 (the C
-    file's comment). Before it is returned, a Python under the preload checks MKL's products (``_MKL_CHECK``).
+    torch's MKL then runs its Intel kernels there: 18-23% less time per step on the AMD EPYC of session 13
+    (the C file's comment). Before it is returned, a Python under the preload checks MKL's products (``_MKL_CHECK``).
 
     ``None`` (and MKL as it is) on any other vendor (``train.cpu_vendor`` of ``cpuinfo``), with
     ``ZNSAC_MKL_INTEL_PATH=0``, or where the library cannot be built or fails the check (said, one line)."""
