@@ -8,7 +8,8 @@
  * one thread, beside other jobs: a 2560 x 750 @ 750 x 750 fp32 product (BCQ's decoder on its 10 samples
  * of every next state) 44.0 ms -> 32.7 ms; a BCQ step 133 -> 113 ms. In the study's runs (session 13,
  * beside one other training job; core-seconds per run-step, sweep_attempts.jsonl): ZNSAC-BC 10.6 ms at
- * K = 3 (13.8 at K = 4 and 15.3-19.0 at K = 1 without it), TD3-BC 7.0 ms at K = 4 (8.5 at K = 5).
+ * K = 3 (13.8 at K = 4 and 15.3-19.0 at K = 1 without it), TD3-BC 7.0 ms at K = 4 (8.5 at K = 5), SAC-BC
+ * 12.1 ms at K = 2 (13.7) but 14.8 ms at K = 1 (14.6-16.3): the larger the products, the larger the gain.
  *
  * The sums come out in another order, so a run trained with it is not bit-equal to one trained
  * without it on the same machine (its sweep_attempts.jsonl records the preload). It is never used to

@@ -143,7 +143,7 @@ POLL_S = 120
 #: measured); ``mkl_intel_path`` builds it under ``$ZNSAC_RUNS/lib``.
 MKL_INTEL_CPU_C = REPO / "study" / "mkl_intel_cpu.c"
 
-#: Run under the preload before it is used: MKL's fp32 products (a BCQ decoder's shape, and a stacked one) against
+#: Run under the preload before it is used: MKL's fp32 products of BCQ's sizes, stacked (``bmm``) and plain, against
 #: numpy's float64 product of the same numbers.
 _MKL_CHECK = """
 import numpy as np, torch
@@ -160,8 +160,8 @@ for name, got, want in (("bmm", torch.bmm(a, w), ref), ("matmul", a[0] @ w[0], r
 def mkl_intel_path(cpuinfo: str | None = None, lib_dir: Path | None = None) -> str | None:
     """On an AMD CPU, ``study/mkl_intel_cpu.c`` built as a shared library (under ``lib_dir``, default
     ``$ZNSAC_RUNS/lib``; rebuilt when the source is newer) for the queue's sweeps to preload (``LD_PRELOAD``):
-    torch's MKL then runs its Intel kernels there: 18-23% less time per step on the AMD EPYC of session 13
-    (the C file's comment). Before it is returned, a Python under the preload checks MKL's products (``_MKL_CHECK``).
+    torch's MKL then runs its Intel kernels there: on the AMD EPYC of session 13, 18-23% less time per step for
+    stacks of 3 or 4 runs, little for one SAC-BC run (the C file's comment). Before it is returned, a Python under the preload checks MKL's products (``_MKL_CHECK``).
 
     ``None`` (and MKL as it is) on any other vendor (``train.cpu_vendor`` of ``cpuinfo``), with
     ``ZNSAC_MKL_INTEL_PATH=0``, or where the library cannot be built or fails the check (said, one line)."""
