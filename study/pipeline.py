@@ -161,7 +161,8 @@ def mkl_intel_path(cpuinfo: str | None = None, lib_dir: Path | None = None) -> s
     """On an AMD CPU, ``study/mkl_intel_cpu.c`` built as a shared library (under ``lib_dir``, default
     ``$ZNSAC_RUNS/lib``; rebuilt when the source is newer) for the queue's sweeps to preload (``LD_PRELOAD``):
     torch's MKL then runs its Intel kernels there: on the AMD EPYC of session 13, 18-23% less time per step for
-    stacks of 3 or 4 runs, little for one SAC-BC run (the C file's comment). Before it is returned, a Python under the preload checks MKL's products (``_MKL_CHECK``).
+    stacks of 3 or 4 runs, little for one SAC-BC run (the C file's comment). Before it is returned, a Python
+    under the preload checks MKL's products (``_MKL_CHECK``).
 
     ``None`` (and MKL as it is) on any other vendor (``train.cpu_vendor`` of ``cpuinfo``), with
     ``ZNSAC_MKL_INTEL_PATH=0``, or where the library cannot be built or fails the check (said, one line)."""
@@ -178,15 +179,19 @@ def mkl_intel_path(cpuinfo: str | None = None, lib_dir: Path | None = None) -> s
             subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-o", str(tmp), str(MKL_INTEL_CPU_C)],
                            check=True, capture_output=True, text=True)
             os.replace(tmp, lib)
-        check = subprocess.run([sys.executable, "-c", _MKL_CHECK], capture_output=True, text=True, timeout=600,
-                               env={**os.environ, "LD_PRELOAD": str(lib)})
     except (OSError, subprocess.SubprocessError) as e:
         detail = getattr(e, "stderr", None) or e
         say(f"MKL keeps its code for non-Intel CPUs: {MKL_INTEL_CPU_C} was not built ({str(detail).strip()})")
         return None
-    if check.returncode != 0:
-        last = (check.stderr.strip().splitlines() or ["no output"])[-1]
-        say(f"MKL keeps its code for non-Intel CPUs: under the preload of {lib} its products failed the check ({last})")
+    try:
+        check = subprocess.run([sys.executable, "-c", _MKL_CHECK], capture_output=True, text=True, timeout=600,
+                               env={**os.environ, "LD_PRELOAD": str(lib)})
+        failed = None if check.returncode == 0 else (check.stderr.strip().splitlines() or ["no output"])[-1]
+    except (OSError, subprocess.SubprocessError) as e:  # a check that could not run, or ran past 600 s
+        failed = str(e)
+    if failed is not None:
+        say(f"MKL keeps its code for non-Intel CPUs: under the preload of {lib} its products failed the check "
+            f"({failed})")
         return None
     return str(lib)
 

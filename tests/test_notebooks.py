@@ -292,10 +292,11 @@ def test_compute_table(tmp_path):
     assert t["device"].tolist() == ["? (Xeon @ 2.00GHz)", "? (not recorded)"] and t["runs"].tolist() == [1, 1]
     # MKL's Intel kernels preloaded on an AMD CPU (study/mkl_intel_cpu.c) change the speed: not pooled either
     lib = "/root/znsac_runs/lib/mkl_intel_cpu.so"
-    for run, starts in ((recs[0], [0]), (recs[1], [None, 500])):  # from the start; after an attempt without it
-        for from_step in starts:
-            sweep._append_attempt(run.path, {"event": "start", "from_step": from_step or 0,
-                                             **({"ld_preload": lib} if from_step is not None else {})})
+    # (from_step, preloaded) of each attempt: with it from the start; with it only after an attempt without it
+    for run, starts in ((recs[0], [(0, True)]), (recs[1], [(0, False), (500, True)])):
+        for from_step, preloaded in starts:
+            sweep._append_attempt(run.path, {"event": "start", "from_step": from_step,
+                                             **({"ld_preload": lib} if preloaded else {})})
         sweep._append_attempt(run.path, {"event": "end", "status": "done", "cpu": "AMD EPYC"})
     assert sorted(book.compute_table(book.all_records(tmp_path)[1])["device"]) == [
         "? (AMD EPYC, MKL's Intel kernels (part of the run))", "? (AMD EPYC, MKL's Intel kernels)"]

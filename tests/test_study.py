@@ -526,11 +526,18 @@ def test_mkl_intel_path_that_cannot_be_built_or_fails_its_check_is_not_used(real
     assert mod.mkl_intel_path(AMD, lib_dir=tmp_path) is None
     assert "failed the check (AssertionError: MKL's bmm is off)" in said[1]
 
+    def too_slow(cmd, **kw):
+        raise mod.subprocess.TimeoutExpired(cmd, kw["timeout"])
+
+    monkeypatch.setattr(mod.subprocess, "run", too_slow)
+    assert mod.mkl_intel_path(AMD, lib_dir=tmp_path) is None
+    assert "failed the check" in said[2] and "timed out after 600 seconds" in said[2]
+
 
 def test_the_queue_preloads_mkl_intel_path_into_its_sweeps(pipeline, monkeypatch, tmp_path):
     q = tmp_path / "queue.txt"
     q.write_text("table1 hopper-medium a\n")
-    calls, _ = fake_study(pipeline, monkeypatch, {"hopper-medium": True}, {("table1", "hopper-medium"): 3})
+    fake_study(pipeline, monkeypatch, {"hopper-medium": True}, {("table1", "hopper-medium"): 3})
     envs = []
     monkeypatch.setattr(pipeline.subprocess, "call", lambda cmd, **kw: envs.append(kw["env"]) or 0)
     monkeypatch.setattr(pipeline, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: "/lib/mkl_intel_cpu.so")
@@ -540,4 +547,4 @@ def test_the_queue_preloads_mkl_intel_path_into_its_sweeps(pipeline, monkeypatch
     monkeypatch.setattr(pipeline, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: None)
     monkeypatch.delenv("LD_PRELOAD")
     pipeline.queue(q)
-    assert "LD_PRELOAD" not in envs[-1]
+    assert len(envs) == 2 and "LD_PRELOAD" not in envs[1]
