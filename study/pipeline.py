@@ -4,6 +4,7 @@
     python study/pipeline.py data --queue [FILE]    the datasets the queue's lines need, in its order
     python study/pipeline.py queue [FILE]           the sweeps of study/queue.txt, one after the other
     python study/pipeline.py queue --data-first [FILE]   ``data --queue``, then ``queue``, in one process
+    python study/pipeline.py preload                the LD_PRELOAD a sweep gets here (``sweep_env``; empty: none)
 
 ``data``: ``znsac.generate.train_behaviour`` (1M env steps, hopper 300k; checkpoints every 10k env steps
 under ``$ZNSAC_RUNS/behaviour/<task>-s0``, default /root/znsac_runs; first rebuilt from
@@ -43,7 +44,8 @@ rest, and the queue ends when that time has passed or no line has a run that fit
 bf16 (``znsac.train.native_bf16``: bf16 is emulated there, slower than fp32) a bf16 twin line runs its fp32
 grid and a ``bf16_check`` line is skipped (``grid_here``). On an AMD CPU the sweeps preload
 ``study/mkl_intel_cpu.c`` (``mkl_intel_path``; ``ZNSAC_MKL_INTEL_PATH=0`` turns it off), so that torch's MKL
-runs its Intel kernels there; each run's attempt log records the preload. The data job never preloads it.
+runs its Intel kernels there (``sweep_env``; ``study/run.sh sweep`` takes it too); each run's attempt log records
+the preload. The data job never preloads it.
 """
 
 from __future__ import annotations
@@ -194,6 +196,18 @@ def mkl_intel_path(cpuinfo: str | None = None, lib_dir: Path | None = None) -> s
             f"({failed})")
         return None
     return str(lib)
+
+
+def sweep_env() -> dict[str, str]:
+    """The environment a sweep runs in: this process's, with ``mkl_intel_path`` ahead of its ``LD_PRELOAD``
+    where there is one (said, one line). The queue's sweeps and ``study/run.sh sweep`` (``pipeline.py preload``)
+    both take it."""
+    env = dict(os.environ)
+    preload = mkl_intel_path()
+    if preload:
+        env["LD_PRELOAD"] = ":".join(p for p in (preload, env.get("LD_PRELOAD")) if p)
+        say(f"the sweeps preload {preload}: MKL's Intel kernels on this AMD CPU ({MKL_INTEL_CPU_C.name})")
+    return env
 
 
 def _named(grid: str, pattern_list: str) -> list[str]:
@@ -370,11 +384,7 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
             "bf16 twin grids run as their fp32 grids, bf16_check lines are skipped")
     tried: set[tuple] = set()
     waiting_for: str | None = None
-    env = dict(os.environ)
-    preload = mkl_intel_path()
-    if preload:
-        env["LD_PRELOAD"] = ":".join(p for p in (preload, env.get("LD_PRELOAD")) if p)
-        say(f"queue: the sweeps preload {preload}: MKL's Intel kernels on this AMD CPU ({MKL_INTEL_CPU_C.name})")
+    env = sweep_env()
     if until is not None:
         say(f"queue: starting only what should finish by {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime(until))}")
     while True:
@@ -446,6 +456,12 @@ def main(argv: list[str]) -> None:
         if make_data:  # a machine that refused one dataset would refuse the next: the queue makes none
             make_data = data_for_queue(path, until=until) != "refused"
         queue(path, until=until, make_data=make_data)
+    elif argv == ["preload"]:  # for study/run.sh sweep: the LD_PRELOAD a sweep gets (empty: none); what it says, on stderr
+        from contextlib import redirect_stdout
+
+        with redirect_stdout(sys.stderr):
+            value = sweep_env().get("LD_PRELOAD", "")
+        print(value)
     else:
         sys.exit(__doc__)
 

@@ -5,7 +5,7 @@
 #   study/run.sh behaviour TASK [ENV_STEPS]   online SAC behaviour policy (default 1M steps; hopper 300k)
 #   study/run.sh select TASK                  pick expert/medium, write data/behaviour/TASK/
 #   study/run.sh datasets TASK                make TASK's five datasets (data/datasets/, manifest)
-#   study/run.sh sweep GRID DATASETS [ALGOS]  a sweep at the reduced budget into data/results/
+#   study/run.sh sweep GRID DATASETS [ALGOS]  a sweep at the reduced budget into data/results/ (preloads as queue does)
 #   study/run.sh pipeline TASK [TASK ...]     per task in turn: behaviour, select, datasets (study/pipeline.py)
 #   study/run.sh queue-data [FILE]            only the datasets the queue needs, in its order (a fresh machine)
 #   study/run.sh queue [FILE]                 the sweeps of study/queue.txt in its order, re-read after each sweep
@@ -52,7 +52,9 @@ case "${1:-}" in
   sweep)
     grid=$2; datasets=$3; algos=${4:-}
     log="$RUNS/logs/sweep-$grid-${datasets//[,*]/_}.log"
-    nohup .venv/bin/znsac sweep "$grid" --budget reduced --datasets "$datasets" ${algos:+--algos "$algos"} \
+    # MKL's Intel kernels on an AMD CPU, as the queue's sweeps get them (pipeline.sweep_env)
+    preload=$($PY study/pipeline.py preload 2>> "$log")
+    LD_PRELOAD=$preload nohup .venv/bin/znsac sweep "$grid" --budget reduced --datasets "$datasets" ${algos:+--algos "$algos"} \
       --workers 1 --results data/results >> "$log" 2>&1 &
     echo "sweep $grid $datasets: pid $!, log $log" ;;
   pipeline)

@@ -548,3 +548,20 @@ def test_the_queue_preloads_mkl_intel_path_into_its_sweeps(pipeline, monkeypatch
     monkeypatch.delenv("LD_PRELOAD")
     pipeline.queue(q)
     assert len(envs) == 2 and "LD_PRELOAD" not in envs[1]
+
+
+def test_pipeline_preload_prints_the_ld_preload_a_sweep_gets_and_says_why_on_stderr(real_mkl_intel_path, monkeypatch,
+                                                                                      capsys):
+    """``study/run.sh sweep`` reads stdout as the sweep's LD_PRELOAD: only the value may be there."""
+    mod, said = real_mkl_intel_path
+    monkeypatch.setattr(mod, "say", lambda msg: print(msg))  # the real say prints to stdout
+    monkeypatch.setattr(mod, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: "/lib/mkl_intel_cpu.so")
+    monkeypatch.setenv("LD_PRELOAD", "/lib/other.so")
+    mod.main(["preload"])
+    out, err = capsys.readouterr()
+    assert out == "/lib/mkl_intel_cpu.so:/lib/other.so\n"
+    assert "the sweeps preload /lib/mkl_intel_cpu.so" in err
+    monkeypatch.setattr(mod, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: None)
+    monkeypatch.delenv("LD_PRELOAD")
+    mod.main(["preload"])
+    assert capsys.readouterr() == ("\n", "")  # no preload: an empty line, nothing said
