@@ -18,11 +18,11 @@ order the queue needs them (``data_for_queue``); start the queues beside it, and
 datasets are made.
 
 A machine that does not reproduce the committed datasets (``generate.other_draw``: on the AMD EPYC of
-sessions 10 and 11, without AVX-512, MKL's matmuls draw other actions) gets none of the kinds sampled from a
-policy (``generate.SAMPLED_KINDS``): ``make_dataset`` refuses the first one it makes there, the job does not
-try the others, and the queues train on the random and medium-replay datasets, which take no forward pass
-and which that machine reproduces (the data chapter). Where a random or medium-replay dataset is refused
-too, the data job stops and the queues train nothing.
+sessions 10-14, without AVX-512, MKL's matmuls draw other actions) gets none of the kinds sampled from a
+policy (``generate.SAMPLED_KINDS``) in the native arithmetic (``generate.ARITHMETICS``): ``make_dataset``
+refuses the first one it makes there, the job does not try the others, and the queues train on the portable,
+random and medium-replay datasets, which that machine reproduces (the data chapter). Where a random or
+medium-replay dataset is refused too, the data job stops and the queues train nothing.
 
 ``queue --data-first``: on a fresh 2-core machine, one core's job: it makes the queue's datasets, then
 becomes a queue. Start a plain ``queue`` beside it (it waits for the first dataset, minutes), and there are
@@ -71,25 +71,26 @@ def _not_made(names: list[str]) -> list[str]:
             or not (generate.DEFAULT_DATASET_DIR / made[f"znsac-{n}-v5"]["file"]).is_file()]
 
 
-#: What this process has learnt that the machine does not reproduce (``make_dataset`` refused it): "sampled"
-#: after a dataset of a kind sampled from a policy (``generate.SAMPLED_KINDS``; its cause, the policy's forward
-#: pass, draws every such kind otherwise: the three tried in session 10 all were), "all" after any other.
+#: What this process has learnt that the machine does not reproduce (``make_dataset`` refused it): an arithmetic
+#: (``generate.ARITHMETICS``) after a dataset of a kind sampled from a policy in it (``generate.SAMPLED_KINDS``;
+#: the cause, the policy's forward pass, draws every such kind of that arithmetic otherwise: the three native
+#: ones tried in session 10 all were), "all" after any other.
 _refused: set[str] = set()
 
 
-def _sampled(name: str) -> bool:
-    """Whether dataset ``name`` (``hopper-medium``) is of a kind sampled from a policy (``generate.SAMPLED_KINDS``)."""
+def _cause(name: str) -> str:
+    """What dataset ``name`` (``hopper-medium``) is refused with on a machine that does not reproduce it
+    (``_refused``): the arithmetic of a sampled kind (``generate.dataset_arithmetic``), else "all"."""
     from znsac import generate
-    from znsac.data import parse_dataset_name
 
-    return parse_dataset_name(name).kind in generate.SAMPLED_KINDS
+    return generate.dataset_arithmetic(name) if generate.name_is_sampled(name) else "all"
 
 
 def _makeable(names: list[str]) -> list[str]:
     """Those of ``names`` (``hopper-medium``) that this process has not learnt this machine refuses (``_refused``)."""
     if "all" in _refused:
         return []
-    return [n for n in names if "sampled" not in _refused or not _sampled(n)]
+    return [n for n in names if _cause(n) not in _refused]
 
 
 def _make(name: str, **kwargs) -> bool:
@@ -102,11 +103,11 @@ def _make(name: str, **kwargs) -> bool:
         generate.make_dataset(f"znsac-{name}-v5", progress=False, **kwargs)
         return True
     except OtherDrawError as e:
-        sampled = _sampled(name)
-        _refused.add("sampled" if sampled else "all")
+        cause = _cause(name)
+        _refused.add(cause)
         say(f"refused: {e}")
-        say("no dataset sampled from a policy (medium, medium-expert, expert) is made here; random and "
-            "medium-replay still are" if sampled else "no dataset is made here")
+        say(f"no dataset sampled from a policy (medium, medium-expert, expert) in the {cause} arithmetic is made "
+            "here; the others still are" if cause != "all" else "no dataset is made here")
         return False
 
 
@@ -302,11 +303,12 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
     EPYC of session 10), and a dataset made for runs that a later session trains is made again there.
     A dataset that ``make_dataset`` refuses (this machine does not reproduce it) is not written, and those of
     the same cause are not tried (``_make``): on an AMD EPYC without AVX-512 the first medium, expert or
-    medium-expert dataset is refused, and the random and medium-replay ones are made.
+    medium-expert dataset of the native arithmetic is refused, and the portable, random and medium-replay
+    ones are made.
     Returns ``"made"`` (every dataset the queue needs that this machine makes), ``"paused"`` (enough work made),
     ``"late"`` (past ``until``) or ``"refused"`` (a random or medium-replay dataset was refused: this machine
     makes none)."""
-    from znsac import train
+    from znsac import generate, train
 
     native = train.native_bf16("cpu")
     names = queue_datasets(path, native)
@@ -340,10 +342,11 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
                 return "refused"
             caches.pop(task, None)  # rollouts of a draw this machine does not reproduce: of no later use
             continue
-        if not any(n.split("-", 1)[0] == task and _sampled(n) for n in todo[i + 1:]):
+        if not any(n.split("-", 1)[0] == task and generate.name_is_sampled(n) for n in todo[i + 1:]):
             caches.pop(task, None)  # no later dataset of this task reuses its rollouts
-    say("the queue's datasets are made" if "sampled" not in _refused
-        else "the queue's random and medium-replay datasets are made")
+    say("the queue's datasets are made" if not _refused
+        else f"the queue's datasets are made, but for those sampled in the {' or '.join(sorted(_refused))} "
+             "arithmetic")
     return "made"
 
 

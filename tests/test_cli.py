@@ -82,3 +82,10 @@ def test_notebook_parameters_checked_against_the_notebook():
         check_notebook_parameters(notebook_path("ablation"), ["rho", "rhoo"])
     with pytest.raises(ConfigError, match="notebook: 'ablaton' not found"):
         notebook_path("ablaton")
+
+
+def test_data_make_with_an_unknown_arithmetic_exits_2_with_one_line(capsys):
+    # refused before anything is made (tests/test_generate.py: the manifest entry is kept)
+    assert main(["data", "make", "hopper-medium", "--arithmetic", "exact"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "arithmetic: must be one of native, portable, got 'exact'" in err

@@ -4,6 +4,7 @@ Everything runs on a tiny behaviour run (hidden 8, 1000 env steps) made once per
 """
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -527,3 +528,76 @@ class TestMakeDataset:
             gen.make_dataset("hopper-random", tmp_path, size=0, progress=False, manifest=None)
         with pytest.raises(DataError, match="no whole episode"):
             gen.generate_arrays("halfcheetah-random", size=999)
+
+
+# =============================================================================== the portable arithmetic
+
+#: In a fresh process (MKL reads its environment once): a tiny sampled collection's array hash.
+_COLLECT_PROBE = """
+import sys
+from znsac import generate as gen
+from znsac.data import array_hash
+actor = gen.load_policy(sys.argv[1])
+print(array_hash(gen.collect("hopper", "medium", 1000, 0, actor, n_envs=4, arithmetic=sys.argv[2])))
+"""
+
+
+def _mkl_other_code_path(tmp_path) -> dict[str, str] | None:
+    """An environment that makes torch's MKL run other code on this CPU than it picks itself: fewer
+    instructions (``MKL_ENABLE_INSTRUCTIONS``), and on an AMD CPU, where MKL ignores that, its Intel code
+    through study/mkl_intel_cpu.c preloaded (None: no gcc to build it)."""
+    from znsac.train import cpu_vendor
+
+    env = {"MKL_ENABLE_INSTRUCTIONS": "SSE4_2"}
+    if cpu_vendor() == "AuthenticAMD":
+        if shutil.which("gcc") is None:
+            return None
+        lib = tmp_path / "mkl_intel_cpu.so"
+        subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-o", str(lib),
+                        str(gen.ROOT / "study" / "mkl_intel_cpu.c")], check=True)
+        env["LD_PRELOAD"] = str(lib)
+    return env
+
+
+def test_the_portable_arithmetic_does_not_depend_on_mkls_code_path(tmp_path):
+    """What makes a portable dataset regenerate on another CPU: MKL's code path (the cause of the native
+    datasets' other draws on the AMD EPYC) does not reach its arrays. The native hashes are the witness that
+    the two environments do run different code."""
+    other = _mkl_other_code_path(tmp_path)
+    if other is None:
+        pytest.skip("no gcc to build study/mkl_intel_cpu.c: MKL's code path cannot be changed on this AMD CPU")
+    policy = gen.save_policy(tmp_path / "policy.npz", TanhGaussianActor(make_generators([3]), 11, 3))
+    base = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "MKL_ENABLE_INSTRUCTIONS")}
+
+    def probe(arithmetic, extra):
+        out = subprocess.run([sys.executable, "-c", _COLLECT_PROBE, str(policy), arithmetic], check=True,
+                             capture_output=True, text=True, env={**base, **extra, "OMP_NUM_THREADS": "1"})
+        return out.stdout.strip()
+
+    native = {probe("native", {}), probe("native", other)}
+    portable = {probe("portable", {}), probe("portable", other)}
+    assert len(native) == 2, "the two environments ran the same MKL code: the check below would prove nothing"
+    assert len(portable) == 1
+
+
+def test_a_dataset_keeps_its_entrys_arithmetic_and_another_one_replaces_the_entry(behaviour, tmp_path):
+    manifest = tmp_path / "manifest.json"
+    kw = dict(out_dir=tmp_path, size=SIZE, seed=0, progress=False, behaviour_dir=behaviour["dir"], n_envs=3,
+              manifest=manifest)
+    assert gen.dataset_arithmetic("hopper-expert", manifest) == "portable"  # new: portable
+    gen.make_dataset("hopper-expert", arithmetic="native", **kw)
+    entry = gen.manifest_datasets(manifest)["znsac-hopper-expert-v5"]
+    native_file = load_d4rl(tmp_path / entry["file"])
+    assert "arithmetic" not in entry and "arithmetic" not in native_file.metadata  # as before the field existed
+    assert gen.dataset_arithmetic("znsac-hopper-expert-v5", manifest) == "native"
+    gen.make_dataset("hopper-expert", **kw)  # the entry's: native again, the same dataset (not refused)
+    assert gen.manifest_datasets(manifest)["znsac-hopper-expert-v5"]["array_hash"] == entry["array_hash"]
+    gen.make_dataset("hopper-expert", arithmetic="portable", **kw)  # another recipe: it replaces the entry
+    portable = gen.manifest_datasets(manifest)["znsac-hopper-expert-v5"]
+    assert portable["arithmetic"] == "portable" and load_d4rl(tmp_path / portable["file"]).metadata["arithmetic"] == "portable"
+    assert gen.verify("hopper-expert", manifest, behaviour["dir"], progress=False)["ok"]  # in the entry's arithmetic
+    gen.make_dataset("hopper-random", arithmetic="portable", **kw)  # no forward pass: nothing to record
+    assert "arithmetic" not in gen.manifest_datasets(manifest)["znsac-hopper-random-v5"]
+    with pytest.raises(ConfigError, match="arithmetic: must be one of native, portable, got 'exact'"):
+        gen.make_dataset("hopper-expert", arithmetic="exact", **kw)
+    assert gen.manifest_datasets(manifest)["znsac-hopper-expert-v5"] == portable  # nothing lost

@@ -305,12 +305,15 @@ def test_compute_table(tmp_path):
 def test_manifest_tables(tmp_path):
     assert book.manifest_tables(tmp_path / "missing.json") is None
     m = {"datasets": {"znsac-hopper-random-v5": {"samples": 10, "episodes": 2, "return_mean": 18.0, "return_std": 1.0,
-                                                 "normalized_d4rl_mean": 1.2, "normalized_d4rl_std": 0.1}},
+                                                 "normalized_d4rl_mean": 1.2, "normalized_d4rl_std": 0.1},
+                      "znsac-hopper-medium-v5": {"samples": 10}, "znsac-hopper-expert-v5": {"arithmetic": "portable"}},
          "tasks": {"hopper": {"env_id": "Hopper-v5", "random": {"mean": 18.0}, "expert_sampled": {"mean": 3000.0},
                               "expert_det": {"mean": 3100.0}}}}
     (tmp_path / "m.json").write_text(json.dumps(m))
     datasets, tasks = book.manifest_tables(tmp_path / "m.json")
-    assert datasets.loc[0, "kind"] == "random" and datasets.loc[0, "samples"] == 10
+    assert list(datasets["kind"]) == ["expert", "medium", "random"]  # Table 1's order
+    assert datasets.loc[2, "samples"] == 10
+    assert list(datasets["forward pass"]) == ["portable", "native", "none"]  # native: an entry without the field
     assert tasks.loc[0, "our expert return (sampled)"] == 3000.0
     assert tasks.loc[0, "D4RL expert (REF_MAX)"] == pytest.approx(3234.3)
 

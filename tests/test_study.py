@@ -192,7 +192,7 @@ def test_ready_work_counts_the_lines_up_to_the_first_that_waits_for_a_dataset(pi
     # a line that waits only for datasets this machine does not make (hopper-expert) holds up nothing
     q.write_text("table1 hopper-medium,hopper-expert td3_bc\nablation hopper-medium td3_bc\n")
     assert pipeline.ready_core_s(q, native_bf16=True, rates=rates) == pytest.approx(3_000)
-    pipeline._refused.add("sampled")
+    pipeline._refused.add("native")  # hopper-expert: made, in the committed manifest, in the native arithmetic
     assert pipeline.ready_core_s(q, native_bf16=True, rates=rates) == pytest.approx(3_000 + 2 * 3 * 1_000)
 
 
@@ -212,33 +212,38 @@ def test_a_queue_that_makes_data_makes_the_next_dataset_rather_than_wait(pipelin
     assert calls == [("table1", ("hopper-medium",)), ("table1", ("walker2d-medium",))] and sleeps == []
 
 
-def test_a_machine_that_does_not_reproduce_the_sampled_datasets_makes_only_random_and_medium_replay(
+def test_a_machine_that_does_not_reproduce_the_native_sampled_datasets_makes_the_others(
         pipeline, monkeypatch, tmp_path):
-    """Session 10's AMD EPYC: its policy forward pass draws other actions, so medium, expert and medium-expert
-    are refused; random and medium-replay take none, and are made."""
+    """Session 10's AMD EPYC: its policy forward pass draws other actions in the native arithmetic, so medium,
+    expert and medium-expert made in it are refused; random and medium-replay take none, and the portable
+    arithmetic draws the same everywhere: those are made."""
     from znsac import generate
     from znsac.errors import OtherDrawError
 
     tries, made = [], []
+    portable = {"ant-medium", "ant-expert"}
+    monkeypatch.setattr(generate, "dataset_arithmetic",
+                        lambda name: "portable" if name in portable else "native")
 
     def make(name, progress, _cache=None):
         tries.append(name.removeprefix("znsac-").removesuffix("-v5"))
-        if tries[-1].split("-", 1)[1] in ("medium", "expert", "medium-expert"):
+        if tries[-1].split("-", 1)[1] in ("medium", "expert", "medium-expert") and tries[-1] not in portable:
             raise OtherDrawError(f"dataset {name!r}: made here with array hash 0123, ...: does not reproduce")
         made.append(tries[-1])
 
     monkeypatch.setattr(generate, "make_dataset", make)
-    wanted = ["hopper-medium", "hopper-random", "hopper-expert", "walker2d-medium-expert", "hopper-medium-replay"]
+    wanted = ["hopper-medium", "hopper-random", "hopper-expert", "ant-medium", "walker2d-medium-expert",
+              "hopper-medium-replay", "ant-expert"]
     monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: wanted)
     monkeypatch.setattr(pipeline, "_not_made", lambda names: [n for n in names if n not in made])
     said = []
     monkeypatch.setattr(pipeline, "say", said.append)
     assert pipeline.data_for_queue(tmp_path / "q.txt") == "made"
-    # the first sampled one is tried and refused; the other two sampled ones are not tried
-    assert tries == ["hopper-medium", "hopper-random", "hopper-medium-replay"]
-    assert made == ["hopper-random", "hopper-medium-replay"]
+    # the first native sampled one is tried and refused; the other two native ones are not tried
+    assert tries == ["hopper-medium", "hopper-random", "ant-medium", "hopper-medium-replay", "ant-expert"]
+    assert made == ["hopper-random", "ant-medium", "hopper-medium-replay", "ant-expert"]
     assert any(m.startswith("refused: dataset 'znsac-hopper-medium-v5'") for m in said)
-    assert said[-1] == "the queue's random and medium-replay datasets are made"
+    assert said[-1] == "the queue's datasets are made, but for those sampled in the native arithmetic"
     # a queue that makes data learns the same: it tries hopper-medium once, then makes walker2d-random
     q = tmp_path / "queue.txt"
     q.write_text("table1 hopper-medium a\ntable1 walker2d-random a\n")

@@ -792,9 +792,12 @@ def manifest_tables(path: str | os.PathLike = MANIFEST) -> tuple[pd.DataFrame, p
 
     Returns:
       ``(datasets, tasks)``: one row per dataset (task, kind, samples, episodes, the behaviour
-      return mean and std, and the same D4RL-normalized); one row per task (our random and expert
-      reference returns, the D4RL reference returns they stand in for).
+      return mean and std, and the same D4RL-normalized, and the arithmetic of its policy's forward pass:
+      ``znsac.generate.ARITHMETICS``, "native" for an entry without the field, "none" for the kinds that take
+      no forward pass); one row per task (our random and expert reference returns, the D4RL reference returns
+      they stand in for).
     """
+    from znsac.generate import SAMPLED_KINDS
     from znsac.scores import D4RL_REF_SCORES
 
     path = repo_path(path)
@@ -807,7 +810,8 @@ def manifest_tables(path: str | os.PathLike = MANIFEST) -> tuple[pd.DataFrame, p
         rows.append({"dataset": name, "task": parts["env"], "kind": parts["kind"], "samples": d.get("samples"),
                      "episodes": d.get("episodes"), "return mean": d.get("return_mean"),
                      "return std": d.get("return_std"), "normalized mean": d.get("normalized_d4rl_mean"),
-                     "normalized std": d.get("normalized_d4rl_std")})
+                     "normalized std": d.get("normalized_d4rl_std"),
+                     "forward pass": d.get("arithmetic", "native") if parts["kind"] in SAMPLED_KINDS else "none"})
     datasets = pd.DataFrame(rows)
     if not datasets.empty:
         datasets.insert(datasets.columns.get_loc("samples") + 1, "D4RL v2 samples",

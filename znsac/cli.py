@@ -102,11 +102,11 @@ def _cmd_data_make(ns) -> int:
     from znsac import generate
 
     if ns.name == "all":
-        done = generate.make_all(size=ns.size, workers=ns.workers)
+        done = generate.make_all(size=ns.size, workers=ns.workers, arithmetic=ns.arithmetic)
         for key, names in done.items():
             print(f"{key}: {', '.join(names) if names else '-'}")
     else:
-        print(generate.make_dataset(ns.name, size=ns.size, workers=ns.workers))
+        print(generate.make_dataset(ns.name, size=ns.size, workers=ns.workers, arithmetic=ns.arithmetic))
     return 0
 
 
@@ -260,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--size", type=int, default=1_000_000, help="samples per dataset (default 1M)")
     q.add_argument("--workers", type=int, default=1, help="collection processes, e.g. one per core (the arrays "
                    "do not depend on it; default 1)")
+    q.add_argument("--arithmetic", help="native or portable (generate.ARITHMETICS): the policy forward's, for the "
+                   "kinds sampled from a policy (default: the manifest entry's; portable for a new dataset). Another "
+                   "than the entry's replaces the entry: runs trained on the old dataset no longer match it")
     q.set_defaults(func=_cmd_data_make)
     q = dsub.add_parser("verify", help="regenerate a dataset and compare its hash with the manifest")
     q.add_argument("name", help="e.g. hopper-medium, or all (every dataset the manifest holds)")

@@ -81,6 +81,18 @@ POLICY_KINDS = ("medium", "medium-replay", "medium-expert", "expert")
 #: draws) and medium-replay (the stored actions, re-simulated) take no forward pass, and an AMD EPYC without
 #: AVX-512 reproduces them (sessions 10 and 11).
 SAMPLED_KINDS = ("medium", "medium-expert", "expert")
+#: How the forward pass of a sampled kind is computed, a recipe field (``arithmetic`` in a dataset's metadata and
+#: manifest entry). ``"native"``: this process's torch as it is, MKL and ATen picking their code by CPU; what
+#: the AVX-512 Xeons of sessions 1-9 made the committed datasets with (their entries carry no ``arithmetic``),
+#: and what no other CPU reproduces (``_check_reproduced``). ``"portable"``: the lanes run in processes started
+#: with ``PORTABLE_ENV``: MKL's conditional numerical reproducibility (``MKL_CBWR=COMPATIBLE``, one thread: the
+#: same results on every x86-64 CPU, by Intel's documentation) and ATen's kernels without vector extensions.
+#: On the AMD EPYC of session 14 (hopper medium policy, 19,839 samples) the portable arrays were the same
+#: with and without MKL's Intel kernels preloaded and with ATen's AVX2 kernels, where the native ones changed
+#: with the preload; about 20% slower to make.
+ARITHMETICS = ("native", "portable")
+PORTABLE_ENV = {"MKL_CBWR": "COMPATIBLE", "ATEN_CPU_CAPABILITY": "default", "MKL_NUM_THREADS": "1",
+                "OMP_NUM_THREADS": "1"}
 _KIND_INDEX = {"random": 0, "medium": 1, "medium-replay": 2, "medium-expert": 3, "expert": 4}
 _SEED_TAG = 0x7A6E5AC  # "znsac"
 
@@ -1186,11 +1198,29 @@ def _lanes_worker(conn, spec: dict) -> None:
     conn.close()
 
 
+@contextlib.contextmanager
+def _environ(env: Mapping[str, str] | None):
+    """``os.environ`` with ``env`` set for the block (a spawned process inherits it when it starts), then as
+    it was."""
+    saved = {k: os.environ.get(k) for k in env or {}}
+    os.environ.update(env or {})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def _collect_parallel(task: str, kind: str, size: int, seed: int, actor: TanhGaussianActor | None,
-                      n_envs: int, env_kwargs: dict[str, Any] | None, workers: int, bar) -> dict[int, _Episode]:
+                      n_envs: int, env_kwargs: dict[str, Any] | None, workers: int, bar,
+                      env: Mapping[str, str] | None = None) -> dict[int, _Episode]:
     """``collect``'s episodes from ``workers`` processes, in blocks of consecutive episodes handed
     out in order, until the finished episodes 0, 1, 2, ... without a gap reach ``size`` steps:
-    the longest prefix that fits is then the one a single process finds."""
+    the longest prefix that fits is then the one a single process finds. The processes start with
+    ``env`` added to this one's environment (``PORTABLE_ENV``)."""
     import multiprocessing as mp
     from multiprocessing.connection import wait
 
@@ -1201,7 +1231,8 @@ def _collect_parallel(task: str, kind: str, size: int, seed: int, actor: TanhGau
     for _ in range(workers):
         parent, child = ctx.Pipe()
         proc = ctx.Process(target=_lanes_worker, args=(child, spec), daemon=True)
-        proc.start()
+        with _environ(env):
+            proc.start()
         child.close()
         procs.append(proc)
         conns.append(parent)
@@ -1268,7 +1299,7 @@ def _collect_parallel(task: str, kind: str, size: int, seed: int, actor: TanhGau
 
 def collect(task: str, kind: str, size: int, seed: int = 0, actor: TanhGaussianActor | None = None,
             n_envs: int = 32, env_kwargs: dict[str, Any] | None = None,
-            progress: bool = False, workers: int = 1) -> dict[str, np.ndarray]:
+            progress: bool = False, workers: int = 1, arithmetic: str = "native") -> dict[str, np.ndarray]:
     """Collect whole episodes with a policy (or uniform random actions) over lockstep envs.
 
     Episode ``j`` resets with ``dataset_episode_seeds(kind, seed, j)``'s seed and draws its noise
@@ -1279,7 +1310,8 @@ def collect(task: str, kind: str, size: int, seed: int = 0, actor: TanhGaussianA
     so the floating-point results do not depend on how many lanes are busy). With ``workers > 1``
     that many processes (one torch thread each) run blocks of consecutive episodes, each with its
     own ``n_envs`` lanes; the arrays are the same as with one (an episode depends on its number
-    only), apart from the time.
+    only), apart from the time. With an actor and ``arithmetic="portable"`` (``ARITHMETICS``) the lanes
+    always run in spawned processes (``workers`` of them, one at least) started with ``PORTABLE_ENV``.
 
     Args:
       task, kind: the task key and the dataset kind (``kind`` only selects the seeds).
@@ -1288,6 +1320,7 @@ def collect(task: str, kind: str, size: int, seed: int = 0, actor: TanhGaussianA
       actor: a ``K = 1`` tanh-Gaussian policy (actions sampled, like D4RL); None: uniform actions.
       n_envs: lockstep lanes (per worker).
       workers: processes.
+      arithmetic: the policy forward's, ``"native"`` or ``"portable"`` (no effect without an actor).
 
     Returns:
       ``observations``, ``actions``, ``rewards``, ``terminals``, ``timeouts``,
@@ -1295,23 +1328,26 @@ def collect(task: str, kind: str, size: int, seed: int = 0, actor: TanhGaussianA
 
     Raises:
       DataError: not even one whole episode fits in ``size``.
-      ConfigError: ``workers`` is not an integer >= 1.
+      ConfigError: ``workers`` is not an integer >= 1, or ``arithmetic`` is not one of ``ARITHMETICS``.
     """
     from tqdm.auto import tqdm
 
     info = _task_info(task)
     if not (isinstance(workers, int) and workers >= 1):
         raise ConfigError(f"workers: must be an integer >= 1, got {workers!r}")
+    _check_arithmetic(arithmetic)
+    portable = arithmetic == "portable" and actor is not None
     bar = tqdm(total=size, unit="step", disable=not progress, desc=f"{info.env} {kind}", smoothing=0.05)
     try:
-        if workers == 1:
+        if workers == 1 and not portable:
             lanes = _Lanes(task, kind, seed, actor, n_envs, env_kwargs)
             try:
                 done = lanes.run(0, None, size, bar)
             finally:
                 lanes.close()
         else:
-            done = _collect_parallel(task, kind, size, seed, actor, n_envs, env_kwargs, workers, bar)
+            done = _collect_parallel(task, kind, size, seed, actor, n_envs, env_kwargs, workers, bar,
+                                     PORTABLE_ENV if portable else None)
     finally:
         bar.close()
     kept, total = [], 0
@@ -1352,12 +1388,15 @@ def _policy_metadata(behaviour: Mapping[str, Any], role: str) -> dict[str, Any]:
 
 def generate_arrays(name: str, size: int = 1_000_000, seed: int = 0,
                     behaviour_dir: str | os.PathLike = DEFAULT_BEHAVIOUR_DIR, n_envs: int = 32,
-                    progress: bool = False, cache: dict | None = None, workers: int = 1
-                    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+                    progress: bool = False, cache: dict | None = None, workers: int = 1,
+                    arithmetic: str = "native") -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The arrays and metadata of one of our datasets, without writing anything.
 
     ``cache`` (a dict) keeps the medium and expert arrays so that medium-expert reuses them.
-    See ``make_dataset`` for the arguments.
+    ``arithmetic`` (``ARITHMETICS``) applies to the kinds sampled from a policy (``SAMPLED_KINDS``), whose
+    metadata then records ``arithmetic`` where it is ``"portable"`` (a native dataset's metadata is as it was
+    before the field existed); the other kinds take no forward pass and ignore it.
+    See ``make_dataset`` for the other arguments.
     """
     from znsac.data import parse_dataset_name
 
@@ -1369,11 +1408,14 @@ def generate_arrays(name: str, size: int = 1_000_000, seed: int = 0,
         raise ConfigError(f"size: must be an integer >= 1, got {size!r}")
     if not (isinstance(n_envs, int) and n_envs >= 1):
         raise ConfigError(f"n_envs: must be an integer >= 1, got {n_envs!r}")
+    _check_arithmetic(arithmetic)
     info, kind = parsed.task, parsed.kind
     meta: dict[str, Any] = {"env_id": info.gym_id, "env_name": info.env, "kind": kind,
                             "dataset": parsed.name, "seed": int(seed), "size_requested": int(size),
                             "n_envs": int(n_envs), "generator_version": GENERATOR_VERSION,
                             **{f"{k}_version": v for k, v in versions().items()}}
+    if kind in SAMPLED_KINDS and arithmetic != "native":
+        meta["arithmetic"] = arithmetic
     env_kwargs: dict[str, Any] = {}
     if kind == "random":
         arrays = collect(info.env, kind, size, seed, None, n_envs, env_kwargs, progress, workers)
@@ -1384,12 +1426,13 @@ def generate_arrays(name: str, size: int = 1_000_000, seed: int = 0,
         folder = Path(behaviour["dir"])
         meta["algorithm"] = "SAC (znsac.agents, Config(algo='sac')), actions sampled"
         if kind in ("medium", "expert"):
-            key = (info.env, kind, size, seed, n_envs, behaviour[kind]["sha256"])
+            key = (info.env, kind, size, seed, n_envs, behaviour[kind]["sha256"], arithmetic)
             if cache is not None and key in cache:
                 arrays = cache[key]
             else:
                 actor = load_policy(folder / behaviour[kind]["file"])
-                arrays = collect(info.env, kind, size, seed, actor, n_envs, env_kwargs, progress, workers)
+                arrays = collect(info.env, kind, size, seed, actor, n_envs, env_kwargs, progress, workers,
+                                 arithmetic)
                 if cache is not None:
                     cache[key] = arrays
             meta.update(_policy_metadata(behaviour, kind))
@@ -1398,7 +1441,7 @@ def generate_arrays(name: str, size: int = 1_000_000, seed: int = 0,
             meta["iteration"] = meta[f"{kind}_policy_env_step"]
         elif kind == "medium-expert":
             parts = [generate_arrays(f"znsac-{info.env}-{k}-v5", size, seed, behaviour_dir, n_envs,
-                                     progress, cache if cache is not None else {}, workers)[0]
+                                     progress, cache if cache is not None else {}, workers, arithmetic)[0]
                      for k in ("medium", "expert")]
             arrays = {k: np.concatenate([parts[0][k], parts[1][k]]) for k in parts[0]}
             meta.update(_policy_metadata(behaviour, "medium"))
@@ -1452,6 +1495,7 @@ def make_dataset(
     threads: int = 1,
     _cache: dict | None = None,
     workers: int = 1,
+    arithmetic: str | None = None,
 ) -> Path:
     """Generate one of our D4RL-style datasets and write it with ``znsac.data.write_d4rl``.
 
@@ -1483,6 +1527,9 @@ def make_dataset(
       n_envs: lockstep lanes (part of what fixes the arrays: it is recorded).
       threads: torch threads for the policy forward.
       workers: collection processes (see ``collect``; the arrays and the file do not depend on it).
+      arithmetic: the policy forward's for the sampled kinds (``ARITHMETICS``); None: the manifest entry's
+        (``dataset_arithmetic``). Another than the entry's is another recipe: the dataset made replaces the
+        entry (how a task's sampled datasets become portable), so runs trained on the old one no longer match.
 
     Returns:
       The written path.
@@ -1495,7 +1542,9 @@ def make_dataset(
 
     _set_threads(threads)
     t0 = time.perf_counter()
-    arrays, meta = generate_arrays(name, size, seed, behaviour_dir, n_envs, progress, _cache, workers)
+    if arithmetic is None:
+        arithmetic = dataset_arithmetic(name, manifest)
+    arrays, meta = generate_arrays(name, size, seed, behaviour_dir, n_envs, progress, _cache, workers, arithmetic)
     meta["generation_s"] = 0.0  # filled in the manifest only: the file's bytes stay deterministic
     parsed = parse_dataset_name(name)
     if manifest is not None:
@@ -1522,7 +1571,22 @@ def make_dataset(
 
 #: What fixes a dataset's arrays besides the machine: a manifest entry with the same values is the
 #: same dataset, and a regenerated one must have its ``array_hash``.
-RECIPE_FIELDS = ("size_requested", "seed", "n_envs", "generator_version")
+RECIPE_FIELDS = ("size_requested", "seed", "n_envs", "generator_version", "arithmetic")
+
+
+def _check_arithmetic(arithmetic: str) -> None:
+    if arithmetic not in ARITHMETICS:
+        raise ConfigError(f"arithmetic: must be one of {', '.join(ARITHMETICS)}, got {arithmetic!r}")
+
+
+def dataset_arithmetic(name: str, manifest: str | os.PathLike | None = DEFAULT_MANIFEST) -> str:
+    """The arithmetic (``ARITHMETICS``) dataset ``name`` is made with: its manifest entry's, ``"native"`` for an
+    entry without the field (made before it existed); ``"portable"`` for a dataset the manifest lacks (or with no
+    manifest), so that a new dataset regenerates on any CPU."""
+    from znsac.data import parse_dataset_name
+
+    entry = manifest_datasets(manifest).get(parse_dataset_name(name).name) if manifest is not None else None
+    return "portable" if entry is None else entry.get("arithmetic", "native")
 
 
 def other_draw(meta: Mapping[str, Any], entry: Mapping[str, Any] | None) -> bool:
@@ -1541,18 +1605,27 @@ def _check_reproduced(name: str, meta: Mapping[str, Any], entry: Mapping[str, An
     whose arrays differ from the entry's: written, it would replace the committed dataset with another
     draw, and the runs trained on it would mix with those trained on the committed one.
 
-    The cause seen (session 10): the behaviour policy's forward pass. MKL picks its matmul code by CPU,
-    and on an AMD EPYC without AVX-512 the sampled actions differ in their last bits from those of the
-    AVX-512 Xeons that made the committed datasets; MuJoCo then amplifies the difference into other
-    episodes. (``MKL_CBWR=COMPATIBLE`` changes the arrays on one machine too.)"""
+    The cause seen (session 10): the behaviour policy's forward pass in the native arithmetic. MKL picks its
+    matmul code by CPU, and on an AMD EPYC without AVX-512 the sampled actions differ in their last bits from
+    those of the AVX-512 Xeons that made the committed datasets; MuJoCo then amplifies the difference into
+    other episodes. The portable arithmetic (``ARITHMETICS``) is another recipe, made to avoid this."""
     if not other_draw(meta, entry):
         return
     from znsac.train import cpu_flags, cpu_model
 
     isa = "with AVX-512" if "avx512f" in cpu_flags() else "without AVX-512"
+    how = f"the {entry.get('arithmetic', 'native')} arithmetic, " if name_is_sampled(name) else ""
     raise OtherDrawError(f"dataset {name!r}: made here with array hash {meta['array_hash'][:12]}, but {manifest} "
-                    f"holds {entry['array_hash'][:12]} for the same recipe and behaviour files: this machine "
-                    f"({cpu_model()}, {isa}) does not reproduce the committed dataset; nothing was written")
+                    f"holds {entry['array_hash'][:12]} for the same recipe ({how}the same behaviour files): this "
+                    f"machine ({cpu_model()}, {isa}) does not reproduce the committed dataset; nothing was written")
+
+
+def name_is_sampled(name: str) -> bool:
+    """Whether dataset ``name`` (``hopper-medium``, ``znsac-hopper-medium-v5``) is of a kind sampled from a
+    policy (``SAMPLED_KINDS``)."""
+    from znsac.data import parse_dataset_name
+
+    return parse_dataset_name(name).kind in SAMPLED_KINDS
 
 
 def _made_from(meta: Mapping[str, Any]) -> dict[str, str]:
@@ -1575,6 +1648,7 @@ def _manifest_entry(parsed, path: Path, meta: Mapping[str, Any], behaviour_dir, 
         "file": parsed.filename, "env_id": meta["env_id"], "kind": parsed.kind,
         "samples": meta["samples"], "episodes": meta["episodes"], "size_requested": meta["size_requested"],
         "seed": meta["seed"], "n_envs": meta["n_envs"], "generator_version": meta["generator_version"],
+        **({"arithmetic": meta["arithmetic"]} if "arithmetic" in meta else {}),
         "return_mean": meta["return_mean"], "return_std": meta["return_std"],
         "normalized_d4rl_mean": float(d4rl_normalized_score(parsed.env, meta["return_mean"])),
         "normalized_d4rl_std": float(100.0 * meta["return_std"] / (ref_max - ref_min)),
@@ -1620,8 +1694,9 @@ def make_all(out_dir: str | os.PathLike = DEFAULT_DATASET_DIR, size: int = 1_000
              behaviour_dir: str | os.PathLike = DEFAULT_BEHAVIOUR_DIR,
              manifest: str | os.PathLike = DEFAULT_MANIFEST, tasks: Sequence[str] | None = None,
              kinds: Sequence[str] | None = None, n_envs: int = 32, threads: int = 1,
-             progress: bool = True, workers: int = 1) -> dict[str, list[str]]:
-    """Make every dataset (4 tasks x 5 kinds) and update the manifest.
+             progress: bool = True, workers: int = 1, arithmetic: str | None = None) -> dict[str, list[str]]:
+    """Make every dataset (4 tasks x 5 kinds) and update the manifest (``arithmetic``: ``make_dataset``'s,
+    for each).
 
     ``random`` needs no behaviour policy and is always made; the other kinds of a task whose
     behaviour artefacts are missing are skipped with a message naming the path looked at.
@@ -1649,7 +1724,7 @@ def make_all(out_dir: str | os.PathLike = DEFAULT_DATASET_DIR, size: int = 1_000
                 skipped.append(name)
                 continue
             make_dataset(name, out_dir, size, seed, progress, behaviour_dir, manifest, n_envs, threads, cache,
-                         workers)
+                         workers, arithmetic)
             made.append(name)
     return {"made": made, "skipped": skipped}
 
@@ -1681,7 +1756,8 @@ def verify(name: str, manifest: str | os.PathLike = DEFAULT_MANIFEST,
     entry = entries[parsed.name]
     _set_threads(threads)
     _, meta = generate_arrays(parsed.name, entry["size_requested"], entry["seed"], behaviour_dir,
-                              entry["n_envs"], progress, workers=workers)
+                              entry["n_envs"], progress, workers=workers,
+                              arithmetic=entry.get("arithmetic", "native"))
     if meta["array_hash"] != entry["array_hash"]:
         raise DataError(f"dataset {parsed.name!r}: regenerated array hash {meta['array_hash'][:12]} differs "
                         f"from the manifest's {entry['array_hash'][:12]} (package versions then "
@@ -1690,7 +1766,8 @@ def verify(name: str, manifest: str | os.PathLike = DEFAULT_MANIFEST,
 
 
 __all__ = [
-    "GENERATOR_VERSION", "ReplayBuffer", "collect", "dataset_episode_seeds", "generate_arrays",
+    "ARITHMETICS", "GENERATOR_VERSION", "PORTABLE_ENV", "ReplayBuffer", "collect", "dataset_arithmetic",
+    "dataset_episode_seeds", "generate_arrays", "name_is_sampled",
     "load_behaviour", "load_policy", "load_run", "make_all", "make_dataset", "manifest_datasets", "other_draw",
     "pack_run",
     "random_returns",
