@@ -576,7 +576,8 @@ def test_the_portable_arithmetic_does_not_depend_on_mkls_code_path(tmp_path):
 
     native = {probe("native", {}), probe("native", other)}
     portable = {probe("portable", {}), probe("portable", other)}
-    assert len(native) == 2, "the two environments ran the same MKL code: the check below would prove nothing"
+    if len(native) == 1:
+        pytest.skip("the two environments drew the same native arrays here: comparing the portable ones would prove nothing")
     assert len(portable) == 1
 
 
