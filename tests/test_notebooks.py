@@ -214,7 +214,7 @@ def test_a_run_on_another_draw_of_a_committed_dataset_is_not_read(tmp_path):
 
     entry = generate.manifest_datasets(book.MANIFEST)["znsac-hopper-medium-v5"]
     (policy, sha), = entry["made_from"].items()
-    md = {f: entry[f] for f in generate.RECIPE_FIELDS} | {"kind": "medium", "medium_policy": policy,
+    md = {f: entry[f] for f in generate.RECIPE_FIELDS if f in entry} | {"kind": "medium", "medium_policy": policy,
                                                            "medium_policy_sha256": sha}
     fake_run(tmp_path, "td3_bc", "hopper-medium", 0, 1000, [1.0], dataset_meta=md | {"array_hash": entry["array_hash"]})
     fake_run(tmp_path, "td3_bc", "hopper-medium", 1, 1000, [2.0], dataset_meta=md | {"array_hash": "f" * 64})
@@ -230,7 +230,7 @@ def test_draw_comparison_puts_each_run_on_another_draw_beside_its_committed_twin
 
     entry = generate.manifest_datasets(book.MANIFEST)["znsac-hopper-medium-v5"]
     (policy, sha), = entry["made_from"].items()
-    md = {f: entry[f] for f in generate.RECIPE_FIELDS} | {"kind": "medium", "medium_policy": policy,
+    md = {f: entry[f] for f in generate.RECIPE_FIELDS if f in entry} | {"kind": "medium", "medium_policy": policy,
                                                            "medium_policy_sha256": sha, "samples": 999_707}
     study, variant = tmp_path / "results", tmp_path / "variants"
     assert book.draw_comparison(variant, study)[1] is None  # nothing yet
