@@ -14,6 +14,7 @@ import pytest
 import torch
 
 import znsac.generate as gen
+from znsac import train
 from znsac.config import Config
 from znsac.data import array_hash, load_d4rl
 from znsac.errors import ConfigError, DataError, OtherDrawError, RunError
@@ -376,7 +377,12 @@ class TestMakeDataset:
         manifest = tmp_path / "manifest.json"
         path = gen.make_dataset("hopper-random", out_dir=tmp_path, size=500, progress=False, manifest=manifest)
         entry = gen.manifest_datasets(manifest)["znsac-hopper-random-v5"]
+        assert gen.reproductions(manifest) == []  # a first making reproduces nothing
         assert gen.make_dataset("hopper-random", out_dir=tmp_path, size=500, progress=False, manifest=manifest) == path
+        (same,) = gen.reproductions(manifest)
+        assert same["arrays_reproduced"] and same["file_reproduced"] and same["array_hash"] == entry["array_hash"]
+        assert same["dataset"] == "znsac-hopper-random-v5" and same["arithmetic"] == "native"
+        assert same["cpu"] == train.cpu_description() and "commit" in same["code"]
         # as if the committed arrays had been made on a machine that draws otherwise
         gen.update_manifest(manifest, datasets={"znsac-hopper-random-v5": {**entry, "array_hash": "0" * 64}})
         before = (path.read_bytes(), manifest.read_bytes())
@@ -385,11 +391,28 @@ class TestMakeDataset:
                                             r"dataset; nothing was written"):
             gen.make_dataset("hopper-random", out_dir=tmp_path, size=500, progress=False, manifest=manifest)
         assert (path.read_bytes(), manifest.read_bytes()) == before
-        # another recipe is another dataset, made on purpose: its entry replaces the old one
+        # the refusal is recorded too: which machine did not reproduce which hash
+        refused = gen.reproductions(manifest)[-1]
+        assert not refused["arrays_reproduced"] and refused["file_reproduced"] is None
+        assert (refused["array_hash"], refused["manifest_array_hash"]) == (entry["array_hash"], "0" * 64)
+        # another recipe is another dataset, made on purpose: its entry replaces the old one, unrecorded
         gen.make_dataset("hopper-random", out_dir=tmp_path, size=400, progress=False, manifest=manifest)
         assert gen.manifest_datasets(manifest)["znsac-hopper-random-v5"]["size_requested"] == 400
+        assert len(gen.reproductions(manifest)) == 2
         # and without a manifest there is nothing to compare with
         gen.make_dataset("hopper-random", out_dir=tmp_path / "free", size=500, progress=False, manifest=None)
+        assert len(gen.reproductions(manifest)) == 2
+
+    def test_verify_records_its_re_making_and_a_file_that_is_not_a_record_is_named(self, tmp_path):
+        manifest = tmp_path / "manifest.json"
+        gen.make_dataset("hopper-random", out_dir=tmp_path, size=300, progress=False, manifest=manifest)
+        assert gen.verify("hopper-random", manifest=manifest, progress=False)["ok"]
+        (rec,) = gen.reproductions(manifest)
+        assert rec["arrays_reproduced"] and rec["file_sha256"] is None and rec["file_reproduced"] is None
+        bad = gen.reproductions_dir(manifest) / "znsac-hopper-random-v5" / "x.json"
+        bad.write_text("{}")
+        with pytest.raises(DataError, match=r"x.json: not a reproduction record \(KeyError"):
+            gen.reproductions(manifest)
 
     def test_timeouts_at_the_time_limit(self, tmp_path):
         arrays, meta = gen.generate_arrays("halfcheetah-random", size=2500, seed=1, n_envs=2)

@@ -193,6 +193,17 @@ def test_native_bf16_reads_the_cpu_flags_and_the_model_name():
     assert trainer.cpu_vendor("") == "unknown"
 
 
+def test_cpu_description_tells_two_epycs_apart_by_family_model_and_isa():
+    zen3 = ("vendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\nmodel name\t: AMD EPYC\nstepping\t: 1\n"
+            "flags\t\t: fpu sse2 avx2 fma\n")
+    zen4 = zen3.replace(": 25", ": 25").replace("model\t\t: 1", "model\t\t: 17").replace("fma", "fma avx512f avx512_bf16")
+    a, b = trainer.cpu_description(zen3), trainer.cpu_description(zen4)
+    assert a == {"model_name": "AMD EPYC", "vendor": "AuthenticAMD", "family": "25", "model": "1", "stepping": "1",
+                 "isa": ["avx2"]}
+    assert a["model_name"] == b["model_name"] and (b["model"], b["isa"]) == ("17", ["avx2", "avx512f", "avx512_bf16"])
+    assert trainer.cpu_description("")["model"] == "unknown" and trainer.cpu_description("")["isa"] == []
+
+
 def test_a_bf16_run_on_a_cpu_without_native_bf16_warns_that_it_is_slower(monkeypatch, tmp_path):
     monkeypatch.setattr(trainer, "native_bf16", lambda device="cpu", cpuinfo=None: False)
     with pytest.raises(DataError), pytest.warns(UserWarning, match="bf16 is emulated on this device"):

@@ -1547,8 +1547,12 @@ def make_dataset(
     arrays, meta = generate_arrays(name, size, seed, behaviour_dir, n_envs, progress, _cache, workers, arithmetic)
     meta["generation_s"] = 0.0  # filled in the manifest only: the file's bytes stay deterministic
     parsed = parse_dataset_name(name)
+    entry = manifest_datasets(manifest).get(parsed.name) if manifest is not None else None
+    remade = same_recipe(meta, entry)  # a re-making of a committed dataset: recorded, reproduced or not
+    if remade and meta["array_hash"] != entry["array_hash"]:
+        write_reproduction(reproduction_record(parsed.name, meta, entry, seconds=time.perf_counter() - t0), manifest)
     if manifest is not None:
-        _check_reproduced(parsed.name, meta, manifest_datasets(manifest).get(parsed.name), manifest)
+        _check_reproduced(parsed.name, meta, entry, manifest)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / parsed.filename
@@ -1564,8 +1568,11 @@ def make_dataset(
               f"{meta['return_mean']:.1f} +- {meta['return_std']:.1f}, {elapsed:.1f} s "
               f"({meta['samples'] / elapsed:,.0f} samples/s)")
     if manifest is not None:
-        update_manifest(manifest, datasets={parsed.name: _manifest_entry(parsed, path, meta, behaviour_dir,
-                                                                         elapsed)})
+        new_entry = _manifest_entry(parsed, path, meta, behaviour_dir, elapsed)
+        if remade:
+            write_reproduction(reproduction_record(parsed.name, meta, entry, new_entry["file_sha256"], elapsed),
+                               manifest)
+        update_manifest(manifest, datasets={parsed.name: new_entry})
     return path
 
 
@@ -1596,8 +1603,77 @@ def other_draw(meta: Mapping[str, Any], entry: Mapping[str, Any] | None) -> bool
     (a size, seed or policy of its own: another dataset) and where there is no entry."""
     if entry is None or meta.get("array_hash") == entry.get("array_hash"):
         return False
-    same_recipe = all(meta.get(f) == entry.get(f) for f in RECIPE_FIELDS)
-    return same_recipe and _made_from(meta) == entry.get("made_from")
+    return same_recipe(meta, entry)
+
+
+def same_recipe(meta: Mapping[str, Any], entry: Mapping[str, Any] | None) -> bool:
+    """Whether a dataset's metadata has a manifest ``entry``'s recipe: the same ``RECIPE_FIELDS`` (an absent
+    ``arithmetic`` is native on both sides) and the same behaviour files. Such a dataset made again is a
+    re-making of the entry: it reproduces it or is another draw (``other_draw``)."""
+    if entry is None:
+        return False
+    fields = [f for f in RECIPE_FIELDS if f != "arithmetic"]
+    return (all(meta.get(f) == entry.get(f) for f in fields)
+            and meta.get("arithmetic", "native") == entry.get("arithmetic", "native")
+            and _made_from(meta) == entry.get("made_from"))
+
+
+def reproductions_dir(manifest: str | os.PathLike) -> Path:
+    """Where the reproduction records of ``manifest``'s datasets are kept: ``reproductions/`` beside it
+    (``data/reproductions/`` for the committed manifest), one folder per dataset."""
+    return Path(manifest).parent / "reproductions"
+
+
+def reproduction_record(name: str, meta: Mapping[str, Any], entry: Mapping[str, Any],
+                        file_sha256: str | None = None, seconds: float | None = None) -> dict[str, Any]:
+    """The record of one re-making of a manifest entry's recipe (``same_recipe``) on this machine: whether
+    its arrays (``array_hash``) and, where a file was written, its bytes (``file_sha256``) are the entry's;
+    the machine (``train.cpu_description``), the environment variables that change MKL's and ATen's code
+    paths, an ``LD_PRELOAD`` (``study/mkl_intel_cpu.c``), package versions, the code's commit and the time.
+    What the data chapter says about which machines reproduce which datasets is read from these."""
+    from znsac.results import code_version
+    from znsac.train import cpu_description
+
+    env_keys = ("LD_PRELOAD", "MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS", "ATEN_CPU_CAPABILITY", "MKL_DEBUG_CPU_TYPE")
+    return {
+        "dataset": name, "arithmetic": entry.get("arithmetic", "native"), "kind": entry.get("kind"),
+        "array_hash": meta["array_hash"], "manifest_array_hash": entry["array_hash"],
+        "arrays_reproduced": meta["array_hash"] == entry["array_hash"],
+        "file_sha256": file_sha256, "manifest_file_sha256": entry.get("file_sha256"),
+        "file_reproduced": None if file_sha256 is None else file_sha256 == entry.get("file_sha256"),
+        "cpu": cpu_description(), "environment": {k: os.environ[k] for k in env_keys if os.environ.get(k)},
+        "versions": versions(), "code": code_version(),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        **({"seconds": round(seconds, 1)} if seconds is not None else {}),
+    }
+
+
+def write_reproduction(record: Mapping[str, Any], manifest: str | os.PathLike) -> Path:
+    """Write a ``reproduction_record`` under ``reproductions_dir(manifest)/<dataset>/`` as
+    ``<time>-<pid>.json`` (a new file each time: records are never overwritten); returns its path."""
+    out = reproductions_dir(manifest) / record["dataset"]
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{record['time'].replace(':', '').replace('-', '')}-{os.getpid()}.json"
+    n = 1
+    while path.exists():
+        path, n = out / f"{path.stem.split('.')[0]}.{n}.json", n + 1
+    path.write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
+    return path
+
+
+def reproductions(manifest: str | os.PathLike = DEFAULT_MANIFEST) -> list[dict[str, Any]]:
+    """Every reproduction record of ``manifest``'s datasets (``write_reproduction``), oldest first, each with
+    its ``path``; empty where there are none. A file that is not a record is named in a ``DataError``."""
+    root = reproductions_dir(manifest)
+    out = []
+    for path in sorted(root.glob("*/*.json")) if root.is_dir() else []:
+        try:
+            rec = json.loads(path.read_text())
+            rec["arrays_reproduced"], rec["dataset"], rec["time"]  # noqa: B018 -- the fields every record has
+        except (ValueError, KeyError, TypeError) as err:
+            raise DataError(f"{path}: not a reproduction record ({type(err).__name__}: {err})") from None
+        out.append({**rec, "path": str(path)})
+    return sorted(out, key=lambda r: r["time"])
 
 
 def _check_reproduced(name: str, meta: Mapping[str, Any], entry: Mapping[str, Any] | None, manifest) -> None:
@@ -1755,9 +1831,12 @@ def verify(name: str, manifest: str | os.PathLike = DEFAULT_MANIFEST,
         raise DataError(f"dataset {parsed.name!r}: not in {manifest}")
     entry = entries[parsed.name]
     _set_threads(threads)
+    t0 = time.perf_counter()
     _, meta = generate_arrays(parsed.name, entry["size_requested"], entry["seed"], behaviour_dir,
                               entry["n_envs"], progress, workers=workers,
                               arithmetic=entry.get("arithmetic", "native"))
+    if same_recipe(meta, entry):  # else the behaviour files changed: not a re-making of the entry
+        write_reproduction(reproduction_record(parsed.name, meta, entry, seconds=time.perf_counter() - t0), manifest)
     if meta["array_hash"] != entry["array_hash"]:
         raise DataError(f"dataset {parsed.name!r}: regenerated array hash {meta['array_hash'][:12]} differs "
                         f"from the manifest's {entry['array_hash'][:12]} (package versions then "
@@ -1769,7 +1848,7 @@ __all__ = [
     "ARITHMETICS", "GENERATOR_VERSION", "PORTABLE_ENV", "ReplayBuffer", "collect", "dataset_arithmetic",
     "dataset_episode_seeds", "generate_arrays", "name_is_sampled",
     "load_behaviour", "load_policy", "load_run", "make_all", "make_dataset", "manifest_datasets", "other_draw",
-    "pack_run",
+    "pack_run", "reproduction_record", "reproductions", "reproductions_dir", "same_recipe", "write_reproduction",
     "random_returns",
     "replay_episodes", "save_policy", "select_policies", "sha256_file", "task_references",
     "train_behaviour", "train_episode_seed", "unpack_run", "update_manifest", "verify", "versions",

@@ -95,6 +95,21 @@ def cpu_flags(cpuinfo: str | None = None) -> set[str]:
     return flags
 
 
+#: The CPU flags that choose the code MKL and ATen run (and so can change a forward pass's last bits):
+#: what ``cpu_description`` reports of a machine.
+ISA_CPU_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
+
+
+def cpu_description(cpuinfo: str | None = None) -> dict[str, Any]:
+    """What tells one CPU from another where arithmetic can differ: model name, vendor, ``cpu family``,
+    ``model`` and ``stepping`` (``/proc/cpuinfo``, or ``cpuinfo``'s text; "unknown" where absent), and which
+    of :data:`ISA_CPU_FLAGS` it has. A model name alone does not do it: every AMD EPYC reads "AMD EPYC"."""
+    flags = cpu_flags(cpuinfo)
+    return {"model_name": cpu_model(cpuinfo), "vendor": cpu_vendor(cpuinfo),
+            "family": _cpuinfo_field("cpu family", cpuinfo), "model": _cpuinfo_field("model\t", cpuinfo),
+            "stepping": _cpuinfo_field("stepping", cpuinfo), "isa": [f for f in ISA_CPU_FLAGS if f in flags]}
+
+
 def native_bf16(device: torch.device | str = "cpu", cpuinfo: str | None = None) -> bool:
     """Whether ``device`` multiplies bf16 natively, so that ``precision = "bf16"`` is a speed-up there:
     a CUDA device that supports bf16, or a CPU with one of :data:`NATIVE_BF16_CPU_FLAGS` among the
