@@ -86,8 +86,35 @@ def _cause(name: str) -> str:
     return generate.dataset_arithmetic(name) if generate.name_is_sampled(name) else "all"
 
 
+def _learn_refused() -> None:
+    """Add to ``_refused`` what the committed reproduction records say machines like this one refused
+    (``generate.refused_here``), once per process: the native hopper-medium took a fresh AMD EPYC 7 minutes to
+    be refused again each session."""
+    global _records_read
+    if _records_read:
+        return
+    from znsac import generate
+
+    _records_read = True
+    for rec in generate.refused_here():
+        name = rec["dataset"].removeprefix("znsac-").removesuffix("-v5")
+        cause = _cause(name)
+        if cause not in _refused:
+            _refused.add(cause)
+            where = Path(rec["path"])
+            where = where.relative_to(REPO) if where.is_relative_to(REPO) else where
+            say(f"{name} was refused on a machine like this one before ({where}): "
+                + (f"no dataset sampled from a policy in the {cause} arithmetic is made here" if cause != "all"
+                   else "no dataset is made here"))
+
+
+_records_read = False
+
+
 def _makeable(names: list[str]) -> list[str]:
-    """Those of ``names`` (``hopper-medium``) that this process has not learnt this machine refuses (``_refused``)."""
+    """Those of ``names`` (``hopper-medium``) that this process has not learnt this machine refuses (``_refused``,
+    with what the committed records say: ``_learn_refused``)."""
+    _learn_refused()
     if "all" in _refused:
         return []
     return [n for n in names if _cause(n) not in _refused]

@@ -409,6 +409,17 @@ class TestMakeDataset:
         assert gen.verify("hopper-random", manifest=manifest, progress=False)["ok"]
         (rec,) = gen.reproductions(manifest)
         assert rec["arrays_reproduced"] and rec["file_sha256"] is None and rec["file_reproduced"] is None
+        assert gen.refused_here(manifest) == []
+        # refusals: on this machine (returned), on another CPU, in another environment, against an old hash
+        entry = gen.manifest_datasets(manifest)["znsac-hopper-random-v5"]
+        meta = {"array_hash": "b" * 64}
+        here = gen.reproduction_record("znsac-hopper-random-v5", meta, entry)
+        for rec in (here, {**here, "cpu": {**here["cpu"], "model": "other"}},
+                    {**here, "environment": {**here["environment"], "MKL_CBWR": "AVX2"}},
+                    {**here, "manifest_array_hash": "e" * 64}):
+            gen.write_reproduction(rec, manifest)
+        (refused,) = gen.refused_here(manifest)
+        assert {k: refused[k] for k in here} == here
         bad = gen.reproductions_dir(manifest) / "znsac-hopper-random-v5" / "x.json"
         bad.write_text("{}")
         with pytest.raises(DataError, match=r"x.json: not a reproduction record \(KeyError"):

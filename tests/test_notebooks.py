@@ -208,14 +208,22 @@ def test_study_runs_are_read_and_the_largest_budget_kept(tmp_path):
                       smoke=False)
 
 
-def test_a_run_on_another_draw_of_a_committed_dataset_is_not_read(tmp_path):
-    """The committed hopper-medium's recipe with other arrays (as the AMD EPYC of session 10 drew it)."""
+def hopper_medium_recipe() -> tuple[dict, dict]:
+    """The committed hopper-medium's manifest entry, and its recipe as a dataset file's metadata has it (an entry
+    without ``arithmetic`` is native: the field is left out as the entry leaves it out)."""
     from znsac import generate
 
     entry = generate.manifest_datasets(book.MANIFEST)["znsac-hopper-medium-v5"]
     (policy, sha), = entry["made_from"].items()
-    md = {f: entry[f] for f in generate.RECIPE_FIELDS if f in entry} | {"kind": "medium", "medium_policy": policy,
-                                                           "medium_policy_sha256": sha}
+    md = {f: entry[f] for f in generate.RECIPE_FIELDS if f in entry}
+    return entry, md | {"kind": "medium", "medium_policy": policy, "medium_policy_sha256": sha}
+
+
+def test_a_run_on_another_draw_of_a_committed_dataset_is_not_read(tmp_path):
+    """The committed hopper-medium's recipe with other arrays (as the AMD EPYC of session 10 drew it)."""
+    from znsac import generate
+
+    entry, md = hopper_medium_recipe()
     fake_run(tmp_path, "td3_bc", "hopper-medium", 0, 1000, [1.0], dataset_meta=md | {"array_hash": entry["array_hash"]})
     fake_run(tmp_path, "td3_bc", "hopper-medium", 1, 1000, [2.0], dataset_meta=md | {"array_hash": "f" * 64})
     fake_run(tmp_path, "td3_bc", "hopper-medium", 2, 1000, [3.0], dataset_meta=md | {"array_hash": "f" * 64,
@@ -226,12 +234,8 @@ def test_a_run_on_another_draw_of_a_committed_dataset_is_not_read(tmp_path):
 
 
 def test_draw_comparison_puts_each_run_on_another_draw_beside_its_committed_twin(tmp_path):
-    from znsac import generate
-
-    entry = generate.manifest_datasets(book.MANIFEST)["znsac-hopper-medium-v5"]
-    (policy, sha), = entry["made_from"].items()
-    md = {f: entry[f] for f in generate.RECIPE_FIELDS if f in entry} | {"kind": "medium", "medium_policy": policy,
-                                                           "medium_policy_sha256": sha, "samples": 999_707}
+    entry, md = hopper_medium_recipe()
+    md = md | {"samples": 999_707}
     study, variant = tmp_path / "results", tmp_path / "variants"
     assert book.draw_comparison(variant, study)[1] is None  # nothing yet
     for seed, (committed, other) in enumerate([(28.0, 30.0), (28.5, 29.5), (27.5, 31.0)]):
@@ -248,6 +252,38 @@ def test_draw_comparison_puts_each_run_on_another_draw_beside_its_committed_twin
     assert cmp.tasks == ["SAC-BC on znsac-hopper-medium-v5"]
     # and the study's own pages never see the other draw
     assert book.find_study_runs(variant, [("sac_bc", "mean_abs"), ("td3_bc", "mean_abs")]) == []
+
+
+def test_reproduction_table_counts_each_machines_re_makings_of_each_dataset(tmp_path):
+    from znsac import generate
+
+    manifest = tmp_path / "manifest.json"
+    assert book.reproduction_table(manifest).empty
+    entry, md = hopper_medium_recipe()
+    zen3 = {"model_name": "AMD EPYC", "vendor": "AuthenticAMD", "family": "25", "model": "1", "stepping": "1",
+            "isa": ["avx2"]}
+    xeon = {**zen3, "model_name": "Intel Xeon", "family": "6", "model": "143", "isa": ["avx2", "avx512f"]}
+
+    def record(name, cpu, arrays, file, day, preload=""):
+        rec = {**generate.reproduction_record(name, {"array_hash": "a" * 64 if arrays else "b" * 64},
+                                              {**entry, "array_hash": "a" * 64, "file_sha256": "c" * 64},
+                                              file_sha256=None if file is None else ("c" if file else "d") * 64),
+               "cpu": cpu, "environment": {"LD_PRELOAD": preload} if preload else {}, "time": f"2026-12-{day}T00:00:00Z"}
+        generate.write_reproduction(rec, manifest)
+
+    record("znsac-hopper-medium-v5", zen3, False, None, 10)
+    record("znsac-hopper-medium-v5", zen3, False, None, 19)
+    record("znsac-hopper-medium-v5", xeon, True, True, 12)
+    record("znsac-hopper-medium-v5", xeon, True, None, 13)  # a verify: no file
+    record("znsac-ant-random-v5", zen3, True, True, 19, preload="/x/mkl_intel_cpu.so")
+    t = book.reproduction_table(manifest)
+    assert list(t["dataset"]) == ["ant-random", "hopper-medium", "hopper-medium"]
+    ant, amd, intel = t.to_dict("records")
+    assert (ant["forward pass"], ant["MKL's Intel kernels"], ant["arrays reproduced"]) == ("none", "preloaded", "1 of 1")
+    assert amd["CPU"] == "AMD EPYC (family 25, model 1)" and amd["ISA"] == "avx2" and amd["forward pass"] == "native"
+    assert (amd["re-makings"], amd["arrays reproduced"], amd["file bytes reproduced"], amd["last"]) == (
+        2, "0 of 2", "no file written", "2026-12-19")
+    assert (intel["arrays reproduced"], intel["file bytes reproduced"], intel["ISA"]) == ("2 of 2", "1 of 1", "avx2 avx512f")
 
 
 def test_a_run_found_twice_counts_once(tmp_path):

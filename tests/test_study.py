@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from znsac import sweep, train
+from znsac import generate, sweep, train
 
 REPO = Path(__file__).resolve().parents[1]
 SPEC = importlib.util.spec_from_file_location("study_pipeline", REPO / "study" / "pipeline.py")
@@ -19,6 +19,7 @@ def pipeline(monkeypatch):
     monkeypatch.setattr(mod, "say", lambda msg: None)
     monkeypatch.setattr(train, "native_bf16", lambda device="cpu", cpuinfo=None: True)  # whatever this CPU is
     monkeypatch.setattr(mod, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: None)  # nothing built or preloaded
+    monkeypatch.setattr(generate, "refused_here", lambda manifest=None: [])  # whatever this CPU refused before
     return mod
 
 
@@ -210,6 +211,26 @@ def test_a_queue_that_makes_data_makes_the_next_dataset_rather_than_wait(pipelin
                         lambda name, progress: made.__setitem__(name.removeprefix("znsac-").removesuffix("-v5"), True))
     pipeline.queue(q, make_data=True)
     assert calls == [("table1", ("hopper-medium",)), ("table1", ("walker2d-medium",))] and sleeps == []
+
+
+def test_a_machine_that_refused_a_native_sampled_dataset_before_does_not_try_one_again(pipeline, monkeypatch, tmp_path):
+    """A committed reproduction record of a refusal on a machine like this one (``generate.refused_here``) stands
+    for the first try: a fresh AMD EPYC spent 7 minutes on the native hopper-medium each session to learn it."""
+    where = REPO / "data" / "reproductions" / "znsac-walker2d-expert-v5" / "x.json"
+    monkeypatch.setattr(generate, "refused_here", lambda manifest=None: [{"dataset": "znsac-walker2d-expert-v5",
+                                                                          "path": str(where)}])
+    monkeypatch.setattr(generate, "dataset_arithmetic", lambda name: "portable" if name == "ant-medium" else "native")
+    tries = []
+    monkeypatch.setattr(generate, "make_dataset", lambda name, progress, _cache=None: tries.append(name))
+    monkeypatch.setattr(pipeline, "queue_datasets",
+                        lambda path, native: ["hopper-medium", "hopper-random", "walker2d-medium-expert", "ant-medium"])
+    monkeypatch.setattr(pipeline, "_not_made", lambda names: list(names))
+    said = []
+    monkeypatch.setattr(pipeline, "say", said.append)
+    assert pipeline.data_for_queue(tmp_path / "q.txt") == "made"
+    assert tries == ["znsac-hopper-random-v5", "znsac-ant-medium-v5"]
+    assert ("walker2d-expert was refused on a machine like this one before (data/reproductions/znsac-walker2d-expert-v5"
+            "/x.json): no dataset sampled from a policy in the native arithmetic is made here") in said
 
 
 def test_a_machine_that_does_not_reproduce_the_native_sampled_datasets_makes_the_others(

@@ -836,6 +836,42 @@ def manifest_tables(path: str | os.PathLike = MANIFEST) -> tuple[pd.DataFrame, p
     return datasets, pd.DataFrame(trows)
 
 
+def reproduction_table(manifest: str | os.PathLike = MANIFEST) -> pd.DataFrame:
+    """Which machines re-made which of the manifest's datasets, and whether they reproduced them: the reproduction
+    records (``znsac.generate.reproductions``, written by ``make_dataset`` and ``verify`` at every re-making of a
+    manifest entry's recipe), one row per dataset, forward pass and machine (CPU model, family and model numbers,
+    the ISA flags of ``znsac.train.ISA_CPU_FLAGS``, whether MKL's Intel kernels were preloaded). Columns "arrays
+    reproduced" and "file bytes reproduced" count the re-makings that matched the manifest's ``array_hash`` and
+    ``file_sha256`` ("n of m"; a ``verify`` writes no file). Empty where there are no records yet."""
+    from znsac.generate import SAMPLED_KINDS, reproductions
+
+    rows = []
+    for r in reproductions(repo_path(manifest)):
+        cpu, parts = r.get("cpu", {}), dataset_parts(r["dataset"])
+        rows.append({
+            "dataset": f"{parts['env']}-{parts['kind']}",
+            "forward pass": r.get("arithmetic", "native") if parts["kind"] in SAMPLED_KINDS else "none",
+            "CPU": f"{cpu.get('model_name', 'unknown')} (family {cpu.get('family', '?')}, model {cpu.get('model', '?')})",
+            "ISA": " ".join(cpu.get("isa", [])) or "none of " + ", ".join(("avx2", "avx512f")),
+            "MKL's Intel kernels": "mkl_intel_cpu" in r.get("environment", {}).get("LD_PRELOAD", ""),
+            "arrays": bool(r["arrays_reproduced"]), "file": r.get("file_reproduced"), "date": r["time"][:10]})
+    cols = ["dataset", "forward pass", "CPU", "ISA", "MKL's Intel kernels", "re-makings", "arrays reproduced",
+            "file bytes reproduced", "last"]
+    if not rows:
+        return pd.DataFrame(columns=cols)
+    df = pd.DataFrame(rows)
+    keys = ["dataset", "forward pass", "CPU", "ISA", "MKL's Intel kernels"]
+    out = []
+    for key, g in df.groupby(keys, sort=True):
+        files = g["file"].dropna()
+        out.append({**dict(zip(keys, key)), "re-makings": len(g), "arrays reproduced": f"{int(g['arrays'].sum())} of {len(g)}",
+                    "file bytes reproduced": f"{int(files.astype(bool).sum())} of {len(files)}" if len(files) else "no file written",
+                    "last": g["date"].max()})
+    out = pd.DataFrame(out)
+    out["MKL's Intel kernels"] = out["MKL's Intel kernels"].map({True: "preloaded", False: "no"})
+    return out[cols]
+
+
 #: Where ``znsac.generate.select_policies`` writes each task's behaviour artefacts.
 BEHAVIOUR_DIR = REPO / "data" / "behaviour"
 

@@ -1634,18 +1634,40 @@ def reproduction_record(name: str, meta: Mapping[str, Any], entry: Mapping[str, 
     from znsac.results import code_version
     from znsac.train import cpu_description
 
-    env_keys = ("LD_PRELOAD", "MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS", "ATEN_CPU_CAPABILITY", "MKL_DEBUG_CPU_TYPE")
     return {
         "dataset": name, "arithmetic": entry.get("arithmetic", "native"), "kind": entry.get("kind"),
         "array_hash": meta["array_hash"], "manifest_array_hash": entry["array_hash"],
         "arrays_reproduced": meta["array_hash"] == entry["array_hash"],
         "file_sha256": file_sha256, "manifest_file_sha256": entry.get("file_sha256"),
         "file_reproduced": None if file_sha256 is None else file_sha256 == entry.get("file_sha256"),
-        "cpu": cpu_description(), "environment": {k: os.environ[k] for k in env_keys if os.environ.get(k)},
+        "cpu": cpu_description(), "environment": arithmetic_environment(),
         "versions": versions(), "code": code_version(),
         "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         **({"seconds": round(seconds, 1)} if seconds is not None else {}),
     }
+
+
+#: The environment variables that change the code MKL and ATen run, and so a forward pass's last bits.
+ARITHMETIC_ENV_KEYS = ("LD_PRELOAD", "MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS", "ATEN_CPU_CAPABILITY", "MKL_DEBUG_CPU_TYPE")
+
+
+def arithmetic_environment() -> dict[str, str]:
+    """This process's values of ``ARITHMETIC_ENV_KEYS`` (those set and not empty). The portable arithmetic sets
+    its own in the processes it spawns (``PORTABLE_ENV``); this is the environment a re-making started in."""
+    return {k: os.environ[k] for k in ARITHMETIC_ENV_KEYS if os.environ.get(k)}
+
+
+def refused_here(manifest: str | os.PathLike = DEFAULT_MANIFEST) -> list[dict[str, Any]]:
+    """The reproduction records (``reproductions``) of re-makings that did not reproduce their dataset's arrays
+    on a machine like this one: the same ``train.cpu_description`` and ``arithmetic_environment``, and a manifest
+    entry that still holds the hash they were compared with (a dataset re-made in another recipe since is
+    another question). What a fresh machine need not try again: re-making a sampled dataset takes minutes."""
+    from znsac.train import cpu_description
+
+    cpu, env, entries = cpu_description(), arithmetic_environment(), manifest_datasets(manifest)
+    return [r for r in reproductions(manifest)
+            if not r["arrays_reproduced"] and r.get("cpu") == cpu and r.get("environment", {}) == env
+            and entries.get(r["dataset"], {}).get("array_hash") == r.get("manifest_array_hash")]
 
 
 def write_reproduction(record: Mapping[str, Any], manifest: str | os.PathLike) -> Path:
@@ -1845,10 +1867,10 @@ def verify(name: str, manifest: str | os.PathLike = DEFAULT_MANIFEST,
 
 
 __all__ = [
-    "ARITHMETICS", "GENERATOR_VERSION", "PORTABLE_ENV", "ReplayBuffer", "collect", "dataset_arithmetic",
+    "ARITHMETICS", "ARITHMETIC_ENV_KEYS", "arithmetic_environment", "GENERATOR_VERSION", "PORTABLE_ENV", "ReplayBuffer", "collect", "dataset_arithmetic",
     "dataset_episode_seeds", "generate_arrays", "name_is_sampled",
     "load_behaviour", "load_policy", "load_run", "make_all", "make_dataset", "manifest_datasets", "other_draw",
-    "pack_run", "reproduction_record", "reproductions", "reproductions_dir", "same_recipe", "write_reproduction",
+    "pack_run", "refused_here", "reproduction_record", "reproductions", "reproductions_dir", "same_recipe", "write_reproduction",
     "random_returns",
     "replay_episodes", "save_policy", "select_policies", "sha256_file", "task_references",
     "train_behaviour", "train_episode_seed", "unpack_run", "update_manifest", "verify", "versions",
