@@ -309,6 +309,15 @@ def _on_other_draw(rec: results.RunRecord, entries: dict) -> bool:
     return other_draw(metadata, entries.get(canonical_dataset(rec.config["dataset"])))
 
 
+def _on_other_arrays(config: dict, meta: dict, entries: dict) -> bool:
+    """Whether a run (its ``config`` and ``meta``) trained on other arrays than the manifest ``entries`` hold
+    for its dataset's name (``generate.other_arrays``: another draw, or another recipe under the name)."""
+    from znsac.generate import other_arrays
+
+    metadata = meta.get("dataset", {}).get("metadata", {})
+    return other_arrays(metadata, entries.get(canonical_dataset(config["dataset"])))
+
+
 def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str, str]],
                     datasets: Sequence[str] | None = None, rhos: Sequence[float] | None = None,
                     precision: str | None = "study", settings: dict | None = None) -> list[results.RunRecord]:
@@ -323,9 +332,11 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
     (``bf16_passed``) and no fp32 run of the same config exists (so the ``bf16_check`` twins never
     enter, and an fp32 run is always preferred).
 
-    A run trained on another draw of one of our datasets (``generate.other_draw``: the manifest's
-    recipe, other arrays, as a machine that does not reproduce the committed dataset makes it) is
-    never read: the study's cells hold the committed datasets' runs only."""
+    A run trained on other arrays than the manifest's for one of our datasets is never read
+    (``generate.other_arrays``): another draw (``generate.other_draw``: the manifest's recipe, other arrays,
+    as a machine that does not reproduce the committed dataset makes it), or another recipe under the name
+    (a size of its own, or a dataset the manifest has since replaced). The study's cells hold the committed
+    datasets' runs only."""
     from znsac.config import PRECISIONS
     from znsac.generate import manifest_datasets
 
@@ -339,7 +350,7 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
     recs = []
     for rec in _finished([repo_path(results_dir)]):
         c = rec.config
-        if _on_other_draw(rec, entries):
+        if _on_other_arrays(c, rec.meta, entries):
             continue
         if (canonical_algo(c["algo"], c["q_normalization"]), c["q_normalization"]) not in want:
             continue
@@ -976,31 +987,47 @@ STUDY_PARTS: tuple[tuple[str, str, tuple[str, ...] | None], ...] = (
 )
 
 
+def _finished_on_committed(run, entries: dict) -> bool:
+    """Whether a sweep's run (``znsac.sweep.RunSpec``) is finished, in its own directory or in another grid's
+    (``sweep.same_run_elsewhere``), on the arrays the manifest ``entries`` hold for its dataset (not
+    ``_on_other_arrays``): a run on a dataset the manifest has since replaced is not a run of the study."""
+    from znsac import sweep
+
+    found = Path(run.out) if sweep.is_finished(run.out) else sweep.same_run_elsewhere(run.out, run.config)
+    if found is None:
+        return False
+    stored = json.loads((Path(found) / results.CONFIG_FILE).read_text())
+    return not _on_other_arrays(stored["config"], stored.get("meta", {}), entries)
+
+
 def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str = "reduced") -> pd.DataFrame:
     """How far each part of the study is: per part, the runs it needs (``znsac.sweep.expand``), how
     many are finished (in their own directory or, shared, in another grid's; or as the bf16 twin of
     the grid ``<grid>_bf16`` for an algorithm whose bf16 side-by-side has passed, as the pages read
-    them), how many of those are bf16, how many datasets have all their runs, and the CPU-hours the
+    them; on the arrays the manifest holds: ``_finished_on_committed``), how many of those are bf16, how many
+    datasets have all their runs, and the CPU-hours the
     runs left would take at the measured speeds (``sweep.core_s_per_step``; at bf16's where the grid
     has a bf16 twin and the algorithm passed, as ``study/queue.txt`` then runs them). Counts files
     only: nothing is trained."""
     from znsac import sweep
 
+    from znsac.generate import manifest_datasets
+
     root = repo_path(results_dir)
     rates = sweep.measured_rates(root) if root.exists() else {}
     passed = bf16_passed(root) if root.exists() else set()
+    entries = manifest_datasets(MANIFEST)
     rows = []
     for part, grid, algos in STUDY_PARTS:
         runs = sweep.expand(grid, budget, root, algos=algos)
-        done = [r for r in runs if sweep.is_finished(r.out) or sweep.same_run_elsewhere(r.out, r.config)]
+        done = [r for r in runs if _finished_on_committed(r, entries)]
         finished = {r.name for r in done}
         twins: dict[str, sweep.RunSpec] = {}
         in_bf16 = 0
         if f"{grid}_bf16" in sweep.GRIDS:  # a bf16 twin counts where the book reads it (find_study_runs)
             twins = {r.name: r for r in sweep.expand(f"{grid}_bf16", budget, root, algos=algos)
                      if canonical_algo(r.config.algo, r.config.q_normalization) in passed}
-            made = {n for n, r in twins.items() if n not in finished
-                    and (sweep.is_finished(r.out) or sweep.same_run_elsewhere(r.out, r.config))}
+            made = {n for n, r in twins.items() if n not in finished and _finished_on_committed(r, entries)}
             finished |= made
             in_bf16 = len(made)
         per_ds: dict[str, list[bool]] = {}

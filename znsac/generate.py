@@ -1606,6 +1606,15 @@ def other_draw(meta: Mapping[str, Any], entry: Mapping[str, Any] | None) -> bool
     return same_recipe(meta, entry)
 
 
+def other_arrays(meta: Mapping[str, Any], entry: Mapping[str, Any] | None) -> bool:
+    """Whether a dataset's metadata (a run record's, or a file's ``metadata/*``) names other arrays than the
+    manifest ``entry`` of its name holds: another draw of the entry's recipe (``other_draw``), or a dataset of
+    another recipe under the same name (a size of its own; or one the manifest has since replaced, as a task's
+    sampled datasets re-made in the portable arithmetic leave the runs of the native ones). False where there is
+    no entry (not one of ours, or a real D4RL file) or the metadata records no ``array_hash``."""
+    return entry is not None and "array_hash" in meta and meta["array_hash"] != entry.get("array_hash")
+
+
 def same_recipe(meta: Mapping[str, Any], entry: Mapping[str, Any] | None) -> bool:
     """Whether a dataset's metadata has a manifest ``entry``'s recipe: the same ``RECIPE_FIELDS`` (an absent
     ``arithmetic`` is native on both sides) and the same behaviour files. Such a dataset made again is a
@@ -1869,7 +1878,7 @@ def verify(name: str, manifest: str | os.PathLike = DEFAULT_MANIFEST,
 __all__ = [
     "ARITHMETICS", "ARITHMETIC_ENV_KEYS", "arithmetic_environment", "GENERATOR_VERSION", "PORTABLE_ENV", "ReplayBuffer", "collect", "dataset_arithmetic",
     "dataset_episode_seeds", "generate_arrays", "name_is_sampled",
-    "load_behaviour", "load_policy", "load_run", "make_all", "make_dataset", "manifest_datasets", "other_draw",
+    "load_behaviour", "load_policy", "load_run", "make_all", "make_dataset", "manifest_datasets", "other_arrays", "other_draw",
     "pack_run", "refused_here", "reproduction_record", "reproductions", "reproductions_dir", "same_recipe", "write_reproduction",
     "random_returns",
     "replay_episodes", "save_policy", "select_policies", "sha256_file", "task_references",
