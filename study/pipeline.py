@@ -201,7 +201,7 @@ def mkl_intel_path(cpuinfo: str | None = None, lib_dir: Path | None = None) -> s
     if os.environ.get("ZNSAC_MKL_INTEL_PATH", "1") == "0" or train.cpu_vendor(cpuinfo) != "AuthenticAMD":
         return None
     lib_dir = Path(lib_dir) if lib_dir is not None else RUNS / "lib"
-    lib = lib_dir / "mkl_intel_cpu.so"
+    lib = lib_dir / train.MKL_INTEL_LIB
     try:
         if not lib.is_file() or lib.stat().st_mtime < MKL_INTEL_CPU_C.stat().st_mtime:
             lib_dir.mkdir(parents=True, exist_ok=True)

@@ -204,6 +204,14 @@ def test_cpu_description_tells_two_epycs_apart_by_family_model_and_isa():
     assert trainer.cpu_description("")["model"] == "unknown" and trainer.cpu_description("")["isa"] == []
 
 
+def test_mkl_intel_preloaded_reads_ld_preload_paths_not_substrings():
+    assert trainer.mkl_intel_preloaded("/root/znsac_runs/lib/mkl_intel_cpu.so")
+    assert trainer.mkl_intel_preloaded("/usr/lib/libfoo.so:/x/mkl_intel_cpu.so") and trainer.mkl_intel_preloaded(
+        "libfoo.so mkl_intel_cpu.so")
+    assert not trainer.mkl_intel_preloaded("/x/mkl_intel_cpu.c") and not trainer.mkl_intel_preloaded("/x/mkl_intel_cpu.so.bak")
+    assert not trainer.mkl_intel_preloaded("/x/not_mkl_intel_cpu.so/libfoo.so") and not trainer.mkl_intel_preloaded(None)
+
+
 def test_a_bf16_run_on_a_cpu_without_native_bf16_warns_that_it_is_slower(monkeypatch, tmp_path):
     monkeypatch.setattr(trainer, "native_bf16", lambda device="cpu", cpuinfo=None: False)
     with pytest.raises(DataError), pytest.warns(UserWarning, match="bf16 is emulated on this device"):

@@ -855,6 +855,7 @@ def reproduction_table(manifest: str | os.PathLike = MANIFEST) -> pd.DataFrame:
     reproduced" and "file bytes reproduced" count the re-makings that matched the manifest's ``array_hash`` and
     ``file_sha256`` ("n of m"; a ``verify`` writes no file). Empty where there are no records yet."""
     from znsac.generate import SAMPLED_KINDS, reproductions
+    from znsac.train import mkl_intel_preloaded
 
     rows = []
     for r in reproductions(repo_path(manifest)):
@@ -864,7 +865,7 @@ def reproduction_table(manifest: str | os.PathLike = MANIFEST) -> pd.DataFrame:
             "forward pass": r.get("arithmetic", "native") if parts["kind"] in SAMPLED_KINDS else "none",
             "CPU": f"{cpu.get('model_name', 'unknown')} (family {cpu.get('family', '?')}, model {cpu.get('model', '?')})",
             "ISA": " ".join(cpu.get("isa", [])) or "none of " + ", ".join(("avx2", "avx512f")),
-            "MKL's Intel kernels": "mkl_intel_cpu" in r.get("environment", {}).get("LD_PRELOAD", ""),
+            "MKL's Intel kernels": mkl_intel_preloaded(r.get("environment", {}).get("LD_PRELOAD")),
             "arrays": bool(r["arrays_reproduced"]), "file": r.get("file_reproduced"), "date": r["time"][:10]})
     cols = ["dataset", "forward pass", "CPU", "ISA", "MKL's Intel kernels", "re-makings", "arrays reproduced",
             "file bytes reproduced", "last"]
@@ -1091,13 +1092,14 @@ def run_cpu(rec: results.RunRecord) -> str:
     preloaded ``study/mkl_intel_cpu.c`` (MKL's Intel kernels on an AMD CPU: its ``start`` line's
     ``ld_preload``), that is said, with "part of the run" where an attempt from step 0 did not."""
     from znsac import sweep
+    from znsac.train import mkl_intel_preloaded
 
     attempts = sweep.read_attempts(rec.path)
     ends = [a for a in attempts if a.get("event") == "end" and a.get("status") == "done"]
     if not ends:
         return "not recorded"
     cpu = ends[-1].get("cpu", "not recorded")
-    preloaded = [a for a in attempts if a.get("event") == "start" and "mkl_intel_cpu" in a.get("ld_preload", "")]
+    preloaded = [a for a in attempts if a.get("event") == "start" and mkl_intel_preloaded(a.get("ld_preload"))]
     if preloaded:
         cpu += ", MKL's Intel kernels" + ("" if min(a.get("from_step", 0) for a in preloaded) == 0
                                           else " (part of the run)")

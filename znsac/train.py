@@ -110,6 +110,17 @@ def cpu_description(cpuinfo: str | None = None) -> dict[str, Any]:
             "stepping": _cpuinfo_field("stepping", cpuinfo), "isa": [f for f in ISA_CPU_FLAGS if f in flags]}
 
 
+#: The library that ``study/mkl_intel_cpu.c`` builds (``study/pipeline.py``'s ``mkl_intel_path``): preloaded on an
+#: AMD CPU, MKL runs its Intel kernels there.
+MKL_INTEL_LIB = "mkl_intel_cpu.so"
+
+
+def mkl_intel_preloaded(ld_preload: str | None) -> bool:
+    """Whether an ``LD_PRELOAD`` value (paths separated by colons or spaces, as ld.so reads it) preloads
+    :data:`MKL_INTEL_LIB`: a path whose file name is that library, not one that merely contains its name."""
+    return any(Path(p).name == MKL_INTEL_LIB for p in (ld_preload or "").replace(":", " ").split())
+
+
 def native_bf16(device: torch.device | str = "cpu", cpuinfo: str | None = None) -> bool:
     """Whether ``device`` multiplies bf16 natively, so that ``precision = "bf16"`` is a speed-up there:
     a CUDA device that supports bf16, or a CPU with one of :data:`NATIVE_BF16_CPU_FLAGS` among the
