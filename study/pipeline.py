@@ -5,6 +5,8 @@
     python study/pipeline.py queue [FILE]           the sweeps of study/queue.txt, one after the other
     python study/pipeline.py queue --data-first [FILE]   ``data --queue``, then ``queue``, in one process
     python study/pipeline.py preload                the LD_PRELOAD a sweep gets here (``sweep_env``; empty: none)
+    python study/pipeline.py supersede              move the runs on datasets the manifest has since replaced
+                                                    out of data/results (``supersede``), so the queue retrains them
 
 ``data``: ``znsac.generate.train_behaviour`` (1M env steps, hopper 300k; checkpoints every 10k env steps
 under ``$ZNSAC_RUNS/behaviour/<task>-s0``, default /root/znsac_runs; first rebuilt from
@@ -52,6 +54,7 @@ from __future__ import annotations
 
 import fnmatch
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -469,6 +472,32 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
         waiting_for = None
 
 
+def supersede(results_dir: Path = REPO / "data" / "results", to: Path = REPO / "data" / "superseded_results"
+              ) -> list[Path]:
+    """Move every finished run under ``results_dir`` that trained on other arrays than the manifest holds for its
+    dataset (``book._on_other_arrays``) to the same place under ``to``, and return the new places. The step of a
+    dataset re-made in another recipe (``znsac data make hopper-medium --arithmetic portable``): the study's pages
+    already leave such runs out (``book.find_study_runs``), but a sweep sees their ``done.json`` and would not
+    train them again on the new dataset. Moved, they are kept, out of the sweeps' way. Nothing is moved if one
+    of them is already under ``to`` (a ``ConfigError`` names it)."""
+    from znsac import book
+    from znsac.errors import ConfigError
+    from znsac.generate import manifest_datasets
+
+    entries = manifest_datasets(book.MANIFEST)
+    stale = [r.path for r in book._finished([results_dir]) if book._on_other_arrays(r.config, r.meta, entries)]
+    moves = [(Path(p), to / Path(p).relative_to(results_dir)) for p in sorted(stale)]
+    taken = [dst for _, dst in moves if dst.exists()]
+    if taken:
+        raise ConfigError(f"{taken[0]}: already exists; nothing was moved ({len(taken)} of {len(moves)} taken)")
+    for src, dst in moves:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(src), str(dst))
+        say(f"superseded: {src.relative_to(results_dir)} trained on arrays the manifest no longer holds; now under {to}")
+    say(f"supersede: {len(moves)} runs moved" if moves else "supersede: every finished run is on the manifest's arrays")
+    return [dst for _, dst in moves]
+
+
 def main(argv: list[str]) -> None:
     """The command line (the module docstring): ``argv`` without the program name."""
     if len(argv) in (2, 3) and argv[:2] == ["data", "--queue"]:
@@ -486,6 +515,8 @@ def main(argv: list[str]) -> None:
         if make_data:  # a machine that refused one dataset would refuse the next: the queue makes none
             make_data = data_for_queue(path, until=until) != "refused"
         queue(path, until=until, make_data=make_data)
+    elif argv == ["supersede"]:
+        supersede()
     elif argv == ["preload"]:  # for study/run.sh sweep: the LD_PRELOAD a sweep gets (empty: none); what it says, on stderr
         from contextlib import redirect_stdout
 

@@ -14,6 +14,8 @@
 #                                             one `queue` keeps to one job per core
 #   study/run.sh pack TASK                    the behaviour run's last checkpoint as a small pack in data/runpacks/
 #   study/run.sh status                       where the behaviour runs and the sweeps stand
+#   study/run.sh supersede                    after a dataset is re-made in another recipe: its old runs leave
+#                                             data/results for data/superseded_results, and the queue retrains them
 #
 # `pipeline` and `queue` run in the background, one core each, and can be started again after a stop:
 # every step skips what is finished and resumes what is not. Two pipelines of different tasks may run at
@@ -74,6 +76,8 @@ case "${1:-}" in
     task=$2
     $PY -c "from znsac.generate import pack_run; m = pack_run('$RUNS/behaviour/$task-s0', 'data/runpacks/$task-s0'); print(f\"packed {m['env_step']} env steps, {len(m['files'])} files\")"
     du -sh "data/runpacks/$task-s0" ;;
+  supersede)
+    $PY study/pipeline.py supersede ;;
   status)
     for d in "$RUNS"/behaviour/*/; do
       [ -f "$d/progress.csv" ] || continue
@@ -87,5 +91,5 @@ case "${1:-}" in
     done
     .venv/bin/znsac sweep status --results data/results 2>/dev/null || true ;;
   *)
-    sed -n '2,17p' "$0"; exit 2 ;;
+    sed -n '2,19p' "$0"; exit 2 ;;
 esac

@@ -591,3 +591,35 @@ def test_pipeline_preload_prints_the_ld_preload_a_sweep_gets_and_says_why_on_std
     monkeypatch.delenv("LD_PRELOAD")
     mod.main(["preload"])
     assert capsys.readouterr() == ("\n", "")  # no preload: an empty line, nothing said
+
+
+def test_supersede_moves_the_runs_on_arrays_the_manifest_no_longer_holds_and_nothing_else(pipeline, tmp_path):
+    """The conversion of a dataset to another recipe: its old runs leave data/results, the others stay."""
+    import json
+
+    from znsac import book, results
+    from znsac.config import Config
+    from znsac.errors import ConfigError
+
+    entry = generate.manifest_datasets(book.MANIFEST)["znsac-hopper-medium-v5"]
+    study, old = tmp_path / "results", tmp_path / "superseded"
+
+    def run(grid, seed, arrays):
+        cfg = Config(algo="td3_bc", dataset="hopper-medium", seed=seed, steps=1000)
+        d = study / grid / "reduced" / book.run_dir_name(cfg)
+        d.mkdir(parents=True)
+        meta = {"dataset": {"metadata": {"array_hash": arrays}}} if arrays else {}
+        results.atomic_write_json(d / results.CONFIG_FILE, {"config": cfg.to_dict(), "meta": meta})
+        results.atomic_write_json(d / results.DONE_FILE, {"status": "done", "steps": 1000})
+        return d
+
+    keep = [run("table1", 0, entry["array_hash"]), run("table1", 1, None)]  # the manifest's; unrecorded
+    gone = run("ablation", 2, "f" * 64)
+    assert pipeline.supersede(study, old) == [old / "ablation" / "reduced" / gone.name]
+    assert all(d.is_dir() for d in keep) and not gone.exists()
+    assert json.loads((old / "ablation" / "reduced" / gone.name / results.DONE_FILE).read_text())["steps"] == 1000
+    assert pipeline.supersede(study, old) == []  # nothing left to move
+    again = run("ablation", 2, "f" * 64)
+    with pytest.raises(ConfigError, match=r"already exists; nothing was moved \(1 of 1 taken\)"):
+        pipeline.supersede(study, old)
+    assert again.is_dir()
