@@ -477,8 +477,9 @@ def supersede(results_dir: Path = REPO / "data" / "results", to: Path = REPO / "
     """Move every finished run under ``results_dir`` that trained on other arrays than the manifest holds for its
     dataset (``book._on_other_arrays``) to the same place under ``to``, and return the new places. The step of a
     dataset re-made in another recipe (``znsac data make hopper-medium --arithmetic portable``): the study's pages
-    already leave such runs out (``book.find_study_runs``), but a sweep sees their ``done.json`` and would not
-    train them again on the new dataset. Moved, they are kept, out of the sweeps' way. Nothing is moved if one
+    would read them as runs of the dataset (``book.find_study_runs`` leaves out only other draws of the recipe
+    the manifest holds), and a sweep, seeing their ``done.json``, would not train them again on the new one.
+    Moved, they are kept, out of the sweeps' and the pages' way. Nothing is moved if one
     of them is already under ``to`` (a ``ConfigError`` names it)."""
     from znsac import book
     from znsac.errors import ConfigError

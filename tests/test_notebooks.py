@@ -229,7 +229,7 @@ def test_a_run_on_another_draw_of_a_committed_dataset_is_not_read(tmp_path):
     fake_run(tmp_path, "td3_bc", "hopper-medium", 2, 1000, [3.0], dataset_meta=md | {"array_hash": "f" * 64,
                                                                                      "size_requested": 5000})
     recs = book.find_study_runs(tmp_path, [("td3_bc", "mean_abs")])
-    assert sorted(r.config["seed"] for r in recs) == [0]  # seed 2's dataset is another recipe: not read either
+    assert sorted(r.config["seed"] for r in recs) == [0, 2]  # seed 2's dataset is another recipe, not a draw
     assert generate.other_draw(md | {"array_hash": "f" * 64}, entry) and not generate.other_draw(md, None)
     other_recipe = md | {"array_hash": "f" * 64, "size_requested": 5000}
     assert not generate.other_draw(other_recipe, entry) and generate.other_arrays(other_recipe, entry)
@@ -427,11 +427,11 @@ def test_study_progress_counts_finished_and_shared_runs(tmp_path):
     assert ablation == 3  # TD3-BC at rho 2.5 on hopper-medium is also the ablation's fixed-lambda TD3-BC
     assert p["runs"].tolist() == [180, 120, 36, 90, 18]
     assert p["datasets complete"].tolist()[0] == "0 of 20"
-    # a run on other arrays than the manifest's (a dataset since replaced, or another draw) is not the study's
-    entry, _ = hopper_medium_recipe()
+    # a run on another draw of the committed dataset is not the study's (find_study_runs)
+    entry, md = hopper_medium_recipe()
     for arrays, counted in (("f" * 64, 2), (entry["array_hash"], 3)):
         results.atomic_write_json(spec.out / results.CONFIG_FILE, {"config": spec.config.to_dict(), "meta": {
-            "dataset": {"metadata": {"array_hash": arrays}}}})
+            "dataset": {"metadata": md | {"array_hash": arrays}}}})
         table1, _, ablation, _, _ = book.study_progress(tmp_path)["finished"].tolist()
         assert table1 == ablation == counted
 

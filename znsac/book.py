@@ -332,11 +332,12 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
     (``bf16_passed``) and no fp32 run of the same config exists (so the ``bf16_check`` twins never
     enter, and an fp32 run is always preferred).
 
-    A run trained on other arrays than the manifest's for one of our datasets is never read
-    (``generate.other_arrays``): another draw (``generate.other_draw``: the manifest's recipe, other arrays,
-    as a machine that does not reproduce the committed dataset makes it), or another recipe under the name
-    (a size of its own, or a dataset the manifest has since replaced). The study's cells hold the committed
-    datasets' runs only."""
+    A run trained on another draw of one of our datasets (``generate.other_draw``: the manifest's
+    recipe, other arrays, as a machine that does not reproduce the committed dataset makes it) is
+    never read: the study's cells hold the committed datasets' runs only. A run on another recipe under
+    the name (a size of its own, as the smoke sets') is read: a results directory of one's own is read
+    as it is. After the manifest replaces a dataset (a new recipe), ``study/run.sh supersede`` moves its
+    old runs out of the study's results (``generate.other_arrays``)."""
     from znsac.config import PRECISIONS
     from znsac.generate import manifest_datasets
 
@@ -350,7 +351,7 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
     recs = []
     for rec in _finished([repo_path(results_dir)]):
         c = rec.config
-        if _on_other_arrays(c, rec.meta, entries):
+        if _on_other_draw(rec, entries):
             continue
         if (canonical_algo(c["algo"], c["q_normalization"]), c["q_normalization"]) not in want:
             continue
@@ -990,22 +991,24 @@ STUDY_PARTS: tuple[tuple[str, str, tuple[str, ...] | None], ...] = (
 
 def _finished_on_committed(run, entries: dict) -> bool:
     """Whether a sweep's run (``znsac.sweep.RunSpec``) is finished, in its own directory or in another grid's
-    (``sweep.same_run_elsewhere``), on the arrays the manifest ``entries`` hold for its dataset (not
-    ``_on_other_arrays``): a run on a dataset the manifest has since replaced is not a run of the study."""
+    (``sweep.same_run_elsewhere``), and not on another draw of its dataset (``generate.other_draw``), as
+    ``find_study_runs`` reads runs."""
     from znsac import sweep
+    from znsac.generate import other_draw
 
     found = Path(run.out) if sweep.is_finished(run.out) else sweep.same_run_elsewhere(run.out, run.config)
     if found is None:
         return False
     stored = json.loads((Path(found) / results.CONFIG_FILE).read_text())
-    return not _on_other_arrays(stored["config"], stored.get("meta", {}), entries)
+    metadata = stored.get("meta", {}).get("dataset", {}).get("metadata", {})
+    return not other_draw(metadata, entries.get(canonical_dataset(stored["config"]["dataset"])))
 
 
 def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str = "reduced") -> pd.DataFrame:
     """How far each part of the study is: per part, the runs it needs (``znsac.sweep.expand``), how
     many are finished (in their own directory or, shared, in another grid's; or as the bf16 twin of
     the grid ``<grid>_bf16`` for an algorithm whose bf16 side-by-side has passed, as the pages read
-    them; on the arrays the manifest holds: ``_finished_on_committed``), how many of those are bf16, how many
+    them; not on another draw: ``_finished_on_committed``), how many of those are bf16, how many
     datasets have all their runs, and the CPU-hours the
     runs left would take at the measured speeds (``sweep.core_s_per_step``; at bf16's where the grid
     has a bf16 twin and the algorithm passed, as ``study/queue.txt`` then runs them). Counts files
