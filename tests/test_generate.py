@@ -392,7 +392,7 @@ class TestMakeDataset:
             gen.make_dataset("hopper-random", out_dir=tmp_path, size=500, progress=False, manifest=manifest)
         assert (path.read_bytes(), manifest.read_bytes()) == before
         # the refusal is recorded too: which machine did not reproduce which hash
-        refused = gen.reproductions(manifest)[-1]
+        refused = gen.reproductions(manifest)[-1]  # the newest, though both were written in the same second
         assert not refused["arrays_reproduced"] and refused["file_reproduced"] is None
         assert (refused["array_hash"], refused["manifest_array_hash"]) == (entry["array_hash"], "0" * 64)
         # another recipe is another dataset, made on purpose: its entry replaces the old one, unrecorded

@@ -1703,8 +1703,9 @@ def reproductions(manifest: str | os.PathLike = DEFAULT_MANIFEST) -> list[dict[s
             rec["arrays_reproduced"], rec["dataset"], rec["time"]  # noqa: B018 -- the fields every record has
         except (ValueError, KeyError, TypeError) as err:
             raise DataError(f"{path}: not a reproduction record ({type(err).__name__}: {err})") from None
-        out.append({**rec, "path": str(path)})
-    return sorted(out, key=lambda r: r["time"])
+        out.append({**rec, "path": str(path), "_written": path.stat().st_mtime_ns})
+    # oldest first: by time, then (records of the same second) by when each file was written
+    return [{k: v for k, v in r.items() if k != "_written"} for r in sorted(out, key=lambda r: (r["time"], r["_written"]))]
 
 
 def _check_reproduced(name: str, meta: Mapping[str, Any], entry: Mapping[str, Any] | None, manifest) -> None:
