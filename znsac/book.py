@@ -300,13 +300,17 @@ def _ensure_runs(configs, out_root: Path, look_in, quiet: bool, same_run) -> lis
 SIDE_STUDY_FIELDS = ("auto_alpha", "alpha_init")
 
 
-def _on_other_draw(rec: results.RunRecord, entries: dict) -> bool:
-    """Whether ``rec`` trained on another draw of a dataset of the manifest ``entries``
-    (``generate.other_draw`` of its dataset's metadata against the entry of its dataset's name)."""
+def _run_dataset(config: dict, meta: dict, entries: dict) -> tuple[dict, dict | None]:
+    """A run's dataset metadata (its ``meta``) and the manifest ``entries``' entry of its dataset's name."""
+    return meta.get("dataset", {}).get("metadata", {}), entries.get(canonical_dataset(config["dataset"]))
+
+
+def _on_other_draw(config: dict, meta: dict, entries: dict) -> bool:
+    """Whether a run (its ``config`` and ``meta``) trained on another draw of a dataset of the manifest
+    ``entries`` (``generate.other_draw`` of its dataset's metadata against the entry of its dataset's name)."""
     from znsac.generate import other_draw
 
-    metadata = rec.meta.get("dataset", {}).get("metadata", {})
-    return other_draw(metadata, entries.get(canonical_dataset(rec.config["dataset"])))
+    return other_draw(*_run_dataset(config, meta, entries))
 
 
 def _on_other_arrays(config: dict, meta: dict, entries: dict) -> bool:
@@ -314,8 +318,7 @@ def _on_other_arrays(config: dict, meta: dict, entries: dict) -> bool:
     for its dataset's name (``generate.other_arrays``: another draw, or another recipe under the name)."""
     from znsac.generate import other_arrays
 
-    metadata = meta.get("dataset", {}).get("metadata", {})
-    return other_arrays(metadata, entries.get(canonical_dataset(config["dataset"])))
+    return other_arrays(*_run_dataset(config, meta, entries))
 
 
 def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str, str]],
@@ -351,7 +354,7 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
     recs = []
     for rec in _finished([repo_path(results_dir)]):
         c = rec.config
-        if _on_other_draw(rec, entries):
+        if _on_other_draw(rec.config, rec.meta, entries):
             continue
         if (canonical_algo(c["algo"], c["q_normalization"]), c["q_normalization"]) not in want:
             continue
@@ -994,14 +997,12 @@ def _finished_on_committed(run, entries: dict) -> bool:
     (``sweep.same_run_elsewhere``), and not on another draw of its dataset (``generate.other_draw``), as
     ``find_study_runs`` reads runs."""
     from znsac import sweep
-    from znsac.generate import other_draw
 
     found = Path(run.out) if sweep.is_finished(run.out) else sweep.same_run_elsewhere(run.out, run.config)
     if found is None:
         return False
     stored = json.loads((Path(found) / results.CONFIG_FILE).read_text())
-    metadata = stored.get("meta", {}).get("dataset", {}).get("metadata", {})
-    return not other_draw(metadata, entries.get(canonical_dataset(stored["config"]["dataset"])))
+    return not _on_other_draw(stored["config"], stored.get("meta", {}), entries)
 
 
 def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str = "reduced") -> pd.DataFrame:
@@ -1014,7 +1015,6 @@ def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str
     has a bf16 twin and the algorithm passed, as ``study/queue.txt`` then runs them). Counts files
     only: nothing is trained."""
     from znsac import sweep
-
     from znsac.generate import manifest_datasets
 
     root = repo_path(results_dir)
@@ -1064,7 +1064,7 @@ def draw_comparison(variant_dir: str | os.PathLike = VARIANT_RESULTS, results_di
     from znsac.generate import manifest_datasets
 
     entries = manifest_datasets(MANIFEST)
-    other = [r for r in _finished([repo_path(variant_dir)]) if _on_other_draw(r, entries)]
+    other = [r for r in _finished([repo_path(variant_dir)]) if _on_other_draw(r.config, r.meta, entries)]
     keys = {_identity_key(r.config) for r in other}
     variants = sorted({(r.config["algo"], r.config["q_normalization"]) for r in other})
     twins = [r for r in find_study_runs(results_dir, variants, sorted({canonical_dataset(r.config["dataset"]) for r in other}))
