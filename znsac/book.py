@@ -992,7 +992,7 @@ STUDY_PARTS: tuple[tuple[str, str, tuple[str, ...] | None], ...] = (
 )
 
 
-def _finished_on_committed(run, entries: dict) -> bool:
+def _read_as_finished(run, entries: dict) -> bool:
     """Whether a sweep's run (``znsac.sweep.RunSpec``) is finished, in its own directory or in another grid's
     (``sweep.same_run_elsewhere``), and not on another draw of its dataset (``generate.other_draw``), as
     ``find_study_runs`` reads runs."""
@@ -1009,7 +1009,7 @@ def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str
     """How far each part of the study is: per part, the runs it needs (``znsac.sweep.expand``), how
     many are finished (in their own directory or, shared, in another grid's; or as the bf16 twin of
     the grid ``<grid>_bf16`` for an algorithm whose bf16 side-by-side has passed, as the pages read
-    them; not on another draw: ``_finished_on_committed``), how many of those are bf16, how many
+    them; not on another draw: ``_read_as_finished``), how many of those are bf16, how many
     datasets have all their runs, and the CPU-hours the
     runs left would take at the measured speeds (``sweep.core_s_per_step``; at bf16's where the grid
     has a bf16 twin and the algorithm passed, as ``study/queue.txt`` then runs them). Counts files
@@ -1024,14 +1024,14 @@ def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str
     rows = []
     for part, grid, algos in STUDY_PARTS:
         runs = sweep.expand(grid, budget, root, algos=algos)
-        done = [r for r in runs if _finished_on_committed(r, entries)]
+        done = [r for r in runs if _read_as_finished(r, entries)]
         finished = {r.name for r in done}
         twins: dict[str, sweep.RunSpec] = {}
         in_bf16 = 0
         if f"{grid}_bf16" in sweep.GRIDS:  # a bf16 twin counts where the book reads it (find_study_runs)
             twins = {r.name: r for r in sweep.expand(f"{grid}_bf16", budget, root, algos=algos)
                      if canonical_algo(r.config.algo, r.config.q_normalization) in passed}
-            made = {n for n, r in twins.items() if n not in finished and _finished_on_committed(r, entries)}
+            made = {n for n, r in twins.items() if n not in finished and _read_as_finished(r, entries)}
             finished |= made
             in_bf16 = len(made)
         per_ds: dict[str, list[bool]] = {}

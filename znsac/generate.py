@@ -77,14 +77,14 @@ DEFAULT_MANIFEST = ROOT / "data" / "manifest.json"
 #: Kinds that need behaviour policies, and the index each kind mixes into its episode seeds.
 POLICY_KINDS = ("medium", "medium-replay", "medium-expert", "expert")
 #: Kinds whose actions the behaviour policy's forward pass samples while the dataset is made: the part that
-#: depends on the machine (MKL picks its matmul code by CPU: ``_check_reproduced``). Random (numpy's uniform
+#: depends on the machine (MKL picks its matmul code by CPU: ``_other_draw_refusal``). Random (numpy's uniform
 #: draws) and medium-replay (the stored actions, re-simulated) take no forward pass, and an AMD EPYC without
 #: AVX-512 reproduces them (sessions 10 and 11).
 SAMPLED_KINDS = ("medium", "medium-expert", "expert")
 #: How the forward pass of a sampled kind is computed, a recipe field (``arithmetic`` in a dataset's metadata and
 #: manifest entry). ``"native"``: this process's torch as it is, MKL and ATen picking their code by CPU; what
 #: the AVX-512 Xeons of sessions 1-9 made the committed datasets with (their entries carry no ``arithmetic``),
-#: and what no other CPU reproduces (``_check_reproduced``). ``"portable"``: the lanes run in processes started
+#: and what no other CPU reproduces (``_other_draw_refusal``). ``"portable"``: the lanes run in processes started
 #: with ``PORTABLE_ENV``: MKL's conditional numerical reproducibility (``MKL_CBWR=COMPATIBLE``, one thread: the
 #: same results on every x86-64 CPU, by Intel's documentation) and ATen's kernels without vector extensions.
 #: On the AMD EPYC of session 14 (hopper medium policy, 19,839 samples) the portable arrays were the same
@@ -1549,10 +1549,9 @@ def make_dataset(
     parsed = parse_dataset_name(name)
     entry = manifest_datasets(manifest).get(parsed.name) if manifest is not None else None
     remade = same_recipe(meta, entry)  # a re-making of a committed dataset: recorded, reproduced or not
-    if remade and meta["array_hash"] != entry["array_hash"]:
+    if manifest is not None and other_draw(meta, entry):  # refused, with its record written first
         write_reproduction(reproduction_record(parsed.name, meta, entry, seconds=time.perf_counter() - t0), manifest)
-    if manifest is not None:
-        _check_reproduced(parsed.name, meta, entry, manifest)
+        raise _other_draw_refusal(parsed.name, meta, entry, manifest)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / parsed.filename
@@ -1708,24 +1707,23 @@ def reproductions(manifest: str | os.PathLike = DEFAULT_MANIFEST) -> list[dict[s
     return [{k: v for k, v in r.items() if k != "_written"} for r in sorted(out, key=lambda r: (r["time"], r["_written"]))]
 
 
-def _check_reproduced(name: str, meta: Mapping[str, Any], entry: Mapping[str, Any] | None, manifest) -> None:
-    """Refuse a dataset made to a manifest entry's recipe (``RECIPE_FIELDS``, the same behaviour files)
-    whose arrays differ from the entry's: written, it would replace the committed dataset with another
-    draw, and the runs trained on it would mix with those trained on the committed one.
+def _other_draw_refusal(name: str, meta: Mapping[str, Any], entry: Mapping[str, Any], manifest) -> OtherDrawError:
+    """The refusal of a dataset made to a manifest entry's recipe (``RECIPE_FIELDS``, the same behaviour files)
+    whose arrays differ from the entry's (``other_draw``): written, it would replace the committed dataset with
+    another draw, and the runs trained on it would mix with those trained on the committed one.
 
     The cause seen (session 10): the behaviour policy's forward pass in the native arithmetic. MKL picks its
     matmul code by CPU, and on an AMD EPYC without AVX-512 the sampled actions differ in their last bits from
     those of the AVX-512 Xeons that made the committed datasets; MuJoCo then amplifies the difference into
     other episodes. The portable arithmetic (``ARITHMETICS``) is another recipe, made to avoid this."""
-    if not other_draw(meta, entry):
-        return
     from znsac.train import cpu_flags, cpu_model
 
     isa = "with AVX-512" if "avx512f" in cpu_flags() else "without AVX-512"
     how = f"the {entry.get('arithmetic', 'native')} arithmetic, " if name_is_sampled(name) else ""
-    raise OtherDrawError(f"dataset {name!r}: made here with array hash {meta['array_hash'][:12]}, but {manifest} "
-                    f"holds {entry['array_hash'][:12]} for the same recipe ({how}the same behaviour files): this "
-                    f"machine ({cpu_model()}, {isa}) does not reproduce the committed dataset; nothing was written")
+    return OtherDrawError(f"dataset {name!r}: made here with array hash {meta['array_hash'][:12]}, but {manifest} "
+                          f"holds {entry['array_hash'][:12]} for the same recipe ({how}the same behaviour files): "
+                          f"this machine ({cpu_model()}, {isa}) does not reproduce the committed dataset; nothing "
+                          f"was written")
 
 
 def name_is_sampled(name: str) -> bool:
