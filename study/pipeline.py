@@ -7,6 +7,8 @@
     python study/pipeline.py preload                the LD_PRELOAD a sweep gets here (``sweep_env``; empty: none)
     python study/pipeline.py supersede              move the runs on datasets the manifest has since replaced
                                                     out of data/results (``supersede``), so the queue retrains them
+    python study/pipeline.py stage                  ``git add`` the files of the finished runs not yet committed
+                                                    (``stage_finished``): unfinished runs and checkpoints stay out
 
 ``data``: ``znsac.generate.train_behaviour`` (1M env steps, hopper 300k; checkpoints every 10k env steps
 under ``$ZNSAC_RUNS/behaviour/<task>-s0``, default /root/znsac_runs; first rebuilt from
@@ -58,6 +60,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -499,6 +502,28 @@ def supersede(results_dir: Path = REPO / "data" / "results", to: Path = REPO / "
     return [dst for _, dst in moves]
 
 
+def stage_finished(dirs: Sequence[Path] = (REPO / "data" / "results", REPO / "data" / "superseded_results"),
+                   repo: Path = REPO) -> list[Path]:
+    """``git add`` the untracked files of every finished run (a ``done.json`` beside them) under ``dirs`` in the
+    git work tree ``repo``, and return those runs' directories. A run still training (no ``done.json``) is left
+    out, and so are the files ``.gitignore`` names (checkpoints, sweep locks): what a session commits at its end
+    is then whole run records only. A directory of ``dirs`` that does not exist is skipped."""
+    from znsac import results
+
+    dirs = [Path(d) for d in dirs if Path(d).is_dir()]
+    if not dirs:
+        return []
+    listed = subprocess.run(["git", "ls-files", "--others", "--exclude-standard", "-z", "--", *map(str, dirs)],
+                            cwd=repo, capture_output=True, text=True, check=True).stdout
+    files = [repo / f for f in listed.split("\0") if f]
+    runs = sorted({f.parent for f in files if (f.parent / results.DONE_FILE).is_file()})
+    staged = [str(f.relative_to(repo)) for f in files if f.parent in runs]
+    for i in range(0, len(staged), 200):  # a bounded command line
+        subprocess.run(["git", "add", "--", *staged[i:i + 200]], cwd=repo, check=True)
+    say(f"stage: {len(staged)} files of {len(runs)} finished runs added" if runs else "stage: no finished run to add")
+    return runs
+
+
 def main(argv: list[str]) -> None:
     """The command line (the module docstring): ``argv`` without the program name."""
     if len(argv) in (2, 3) and argv[:2] == ["data", "--queue"]:
@@ -518,6 +543,8 @@ def main(argv: list[str]) -> None:
         queue(path, until=until, make_data=make_data)
     elif argv == ["supersede"]:
         supersede()
+    elif argv == ["stage"]:
+        stage_finished()
     elif argv == ["preload"]:  # for study/run.sh sweep: the LD_PRELOAD a sweep gets (empty: none); what it says, on stderr
         from contextlib import redirect_stdout
 

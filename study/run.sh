@@ -16,6 +16,8 @@
 #   study/run.sh status                       where the behaviour runs and the sweeps stand
 #   study/run.sh supersede                    after a dataset is re-made in another recipe: its old runs leave
 #                                             data/results for data/superseded_results, and the queue retrains them
+#   study/run.sh stage                        git add the finished runs' records not yet committed (no checkpoints,
+#                                             no unfinished runs), for the session's closing commit
 #
 # `pipeline` and `queue` run in the background, one core each, and can be started again after a stop:
 # every step skips what is finished and resumes what is not. Two pipelines of different tasks may run at
@@ -78,6 +80,8 @@ case "${1:-}" in
     du -sh "data/runpacks/$task-s0" ;;
   supersede)
     $PY study/pipeline.py supersede ;;
+  stage)
+    $PY study/pipeline.py stage ;;
   status)
     for d in "$RUNS"/behaviour/*/; do
       [ -f "$d/progress.csv" ] || continue
@@ -91,5 +95,5 @@ case "${1:-}" in
     done
     .venv/bin/znsac sweep status --results data/results 2>/dev/null || true ;;
   *)
-    sed -n '2,19p' "$0"; exit 2 ;;
+    sed -n '2,20p' "$0"; exit 2 ;;
 esac

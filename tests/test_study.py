@@ -623,3 +623,35 @@ def test_supersede_moves_the_runs_on_arrays_the_manifest_no_longer_holds_and_not
     with pytest.raises(ConfigError, match=r"already exists; nothing was moved \(1 of 1 taken\)"):
         pipeline.supersede(study, old)
     assert again.is_dir()
+
+
+def test_stage_adds_the_files_of_finished_runs_only(pipeline, tmp_path):
+    """A session's closing commit: a finished run's record is staged whole; a run still training, its
+    checkpoint and a committed run are not touched."""
+    import subprocess
+
+    from znsac import results
+
+    repo = tmp_path / "repo"
+    (repo / "results").mkdir(parents=True)
+    git = lambda *a: subprocess.run(["git", *a], cwd=repo, capture_output=True, text=True, check=True).stdout
+    git("init", "-q")
+    (repo / ".gitignore").write_text("checkpoint.pt\n")
+
+    def run(name, done):
+        d = repo / "results" / "table1" / "reduced" / name
+        d.mkdir(parents=True)
+        results.atomic_write_json(d / results.CONFIG_FILE, {"config": {}})
+        (d / "checkpoint.pt").write_bytes(b"x")
+        if done:
+            results.atomic_write_json(d / results.DONE_FILE, {"status": "done"})
+        return d
+
+    done, training = run("a__seed0", True), run("a__seed1", False)
+    assert pipeline.stage_finished([repo / "results", repo / "absent"], repo) == [done]
+    staged = git("diff", "--cached", "--name-only").split()
+    assert staged == [f"results/table1/reduced/a__seed0/{f}" for f in (results.CONFIG_FILE, results.DONE_FILE)]
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "runs")
+    assert pipeline.stage_finished([repo / "results"], repo) == []  # committed: nothing new
+    assert git("status", "--short", "results").split() == ["??", "results/table1/reduced/a__seed1/"]
+    assert training.is_dir()
