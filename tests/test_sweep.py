@@ -211,6 +211,28 @@ def test_grids_share_their_common_runs(tmp_path):
     assert st.counts()["done"] == len(ab)
 
 
+def test_a_finished_run_on_other_arrays_than_the_manifests_is_named_and_not_trained_again(tmp_path):
+    """After a dataset is re-made in another recipe its old runs still count as finished (nothing already
+    written is lost), and the sweep says which, so that they are superseded before the grid is read."""
+    from znsac import generate
+
+    entry = generate.manifest_datasets(generate.DEFAULT_MANIFEST)["znsac-hopper-medium-v5"]
+    runs = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-medium", algos="td3_bc", seeds="0,1,2")
+    for r, arrays in zip(runs, (entry["array_hash"], "f" * 64, None), strict=True):
+        _fake_finished(r.out, r.config)
+        if arrays:
+            stored = json.loads((r.out / results.CONFIG_FILE).read_text())
+            stored["meta"] = {"dataset": {"metadata": {"array_hash": arrays}}}
+            results.atomic_write_json(r.out / results.CONFIG_FILE, stored)
+    entries = generate.manifest_datasets(generate.DEFAULT_MANIFEST)
+    assert [sweep.finished_on_other_arrays(r.out, entries) for r in runs] == [False, True, False]
+    assert not sweep.finished_on_other_arrays(tmp_path / "absent", entries)
+    said = []
+    report = sweep.run_sweep(runs, grid="table1", budget="smoke", log=said.append)
+    assert report.skipped == [r.name for r in runs] and report.other_arrays == [runs[1].name]
+    assert any("1 of the finished runs trained on other arrays" in m and str(runs[1].out) in m for m in said)
+
+
 def test_a_bf16_twin_grid_shares_the_check_runs_and_never_trains_where_fp32_is_made(tmp_path):
     assert {"table1_bf16", "ablation_bf16", "rho_sweep_bf16"} <= set(sweep.GRIDS)
     twins = sweep.expand("table1_bf16", "smoke", tmp_path, datasets="hopper-medium,hopper-expert",

@@ -35,6 +35,7 @@ import pandas as pd
 
 from znsac import results, stats
 from znsac.config import BASELINES, Config, canonical_algo, offline_algos  # noqa: F401 -- part of this module's API
+from znsac.data import canonical_dataset  # noqa: F401 -- part of this module's API
 from znsac.errors import ConfigError, DataError, RunError
 
 #: The repository root; relative paths given to this module are taken from here.
@@ -72,17 +73,6 @@ def repo_path(p: str | os.PathLike) -> Path:
     """``p`` as an absolute path; a relative one is taken from the repository root."""
     p = Path(p).expanduser()
     return p if p.is_absolute() else REPO / p
-
-
-def canonical_dataset(name: str | os.PathLike) -> str:
-    """The canonical name of a dataset (``hopper-medium`` -> ``znsac-hopper-medium-v5``; a path ->
-    the name its file name parses to; else the text itself)."""
-    from znsac.data import parse_dataset_name
-
-    try:
-        return parse_dataset_name(name).name
-    except DataError:
-        return str(name)
 
 
 def dataset_parts(name: str | os.PathLike) -> dict:
@@ -300,25 +290,12 @@ def _ensure_runs(configs, out_root: Path, look_in, quiet: bool, same_run) -> lis
 SIDE_STUDY_FIELDS = ("auto_alpha", "alpha_init")
 
 
-def _run_dataset(config: dict, meta: dict, entries: dict) -> tuple[dict, dict | None]:
-    """A run's dataset metadata (its ``meta``) and the manifest ``entries``' entry of its dataset's name."""
-    return meta.get("dataset", {}).get("metadata", {}), entries.get(canonical_dataset(config["dataset"]))
-
-
 def _on_other_draw(config: dict, meta: dict, entries: dict) -> bool:
     """Whether a run (its ``config`` and ``meta``) trained on another draw of a dataset of the manifest
     ``entries`` (``generate.other_draw`` of its dataset's metadata against the entry of its dataset's name)."""
-    from znsac.generate import other_draw
+    from znsac.generate import other_draw, run_dataset
 
-    return other_draw(*_run_dataset(config, meta, entries))
-
-
-def _on_other_arrays(config: dict, meta: dict, entries: dict) -> bool:
-    """Whether a run (its ``config`` and ``meta``) trained on other arrays than the manifest ``entries`` hold
-    for its dataset's name (``generate.other_arrays``: another draw, or another recipe under the name)."""
-    from znsac.generate import other_arrays
-
-    return other_arrays(*_run_dataset(config, meta, entries))
+    return other_draw(*run_dataset(config, meta, entries))
 
 
 def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str, str]],

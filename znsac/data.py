@@ -193,6 +193,15 @@ def parse_dataset_name(name: str | os.PathLike) -> DatasetName:
     )
 
 
+def canonical_dataset(name: str | os.PathLike) -> str:
+    """The canonical name of a dataset (``hopper-medium`` -> ``znsac-hopper-medium-v5``; a path -> the name its
+    file name parses to; else the text itself): the key of its manifest entry."""
+    try:
+        return parse_dataset_name(name).name
+    except DataError:
+        return str(name)
+
+
 def _env_from_string(text: str) -> str | None:
     """Task key for an env given as ``hopper``, ``Hopper-v5`` or a dataset name; else None."""
     low = str(text).strip().lower()

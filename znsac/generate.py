@@ -1614,6 +1614,16 @@ def other_arrays(meta: Mapping[str, Any], entry: Mapping[str, Any] | None) -> bo
     return entry is not None and "array_hash" in meta and meta["array_hash"] != entry.get("array_hash")
 
 
+def run_dataset(config: Mapping[str, Any], meta: Mapping[str, Any], entries: Mapping[str, Any]
+                ) -> tuple[Mapping[str, Any], Mapping[str, Any] | None]:
+    """A run's dataset metadata (from its record's ``config`` and ``meta``, as ``config.json`` holds them) and the
+    manifest ``entries``' entry of its dataset's name (``data.canonical_dataset``; None: not one of ours): the
+    arguments of ``other_draw`` and ``other_arrays`` for a run."""
+    from znsac.data import canonical_dataset
+
+    return meta.get("dataset", {}).get("metadata", {}), entries.get(canonical_dataset(config["dataset"]))
+
+
 def same_recipe(meta: Mapping[str, Any], entry: Mapping[str, Any] | None) -> bool:
     """Whether a dataset's metadata has a manifest ``entry``'s recipe: the same ``RECIPE_FIELDS`` (an absent
     ``arithmetic`` is native on both sides) and the same behaviour files. Such a dataset made again is a

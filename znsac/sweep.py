@@ -59,7 +59,7 @@ import uuid
 from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from znsac.config import Config, canonical_algo, offline_algos
 from znsac.errors import ConfigError
@@ -606,6 +606,20 @@ def same_run_elsewhere(run_dir: str | os.PathLike, config: Config | dict) -> Pat
     return None
 
 
+def finished_on_other_arrays(run_dir: str | os.PathLike, entries: Mapping[str, Any]) -> bool:
+    """Whether the run record in ``run_dir`` trained on other arrays than the manifest ``entries``
+    (``generate.manifest_datasets``) hold for its dataset (``generate.other_arrays``): another draw of the entry's
+    recipe, or another recipe under the name (a dataset re-made in the portable arithmetic leaves its old runs
+    so). False for a record that cannot be read, a dataset the manifest lacks, or a record without an array hash."""
+    from znsac import generate, results
+
+    try:
+        stored = json.loads((Path(run_dir) / results.CONFIG_FILE).read_text())
+        return generate.other_arrays(*generate.run_dataset(stored["config"], stored.get("meta", {}), entries))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+
+
 # --------------------------------------------------------------------------- groups
 
 
@@ -988,6 +1002,7 @@ class SweepReport:
     total: int
     skipped: list[str] = field(default_factory=list)   # finished before this invocation
     elsewhere: dict[str, str] = field(default_factory=dict)  # of those, the ones finished in another grid: where
+    other_arrays: list[str] = field(default_factory=list)  # of those, the ones on other arrays than the manifest's
     done: list[str] = field(default_factory=list)
     diverged: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
@@ -1034,6 +1049,7 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
     Returns:
       A SweepReport; failures are in it (and in each run's sweep_error.json), never raised.
     """
+    from znsac import generate
     from znsac.data import find_dataset
     from znsac.train import resolve_dataset
 
@@ -1060,6 +1076,14 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
     log(f"znsac sweep: {len(runs)} runs, {len(report.skipped)} finished before"
         + (f" ({shared} of them in another grid)" if shared else "") + f", {len(todo)} to train "
         f"({backend} backend)")
+    entries = generate.manifest_datasets(generate.DEFAULT_MANIFEST) if report.skipped else {}
+    found = {r.name: Path(report.elsewhere.get(r.name, r.out)) for r in runs if r.name in report.skipped}
+    report.other_arrays = [name for name, d in found.items() if finished_on_other_arrays(d, entries)]
+    if report.other_arrays:
+        log(f"znsac sweep: {len(report.other_arrays)} of the finished runs trained on other arrays than "
+            f"data/manifest.json holds for their dataset (first: {found[report.other_arrays[0]]}); they count as "
+            "finished and are not trained again (where the manifest's dataset was re-made in another recipe, "
+            "study/run.sh supersede moves them out of the way, and the sweep then trains them on it)")
     if not todo:
         report.wall_s = time.perf_counter() - t0
         return report
