@@ -836,7 +836,7 @@ def reproduction_table(manifest: str | os.PathLike = MANIFEST) -> pd.DataFrame:
     reproduced" and "file bytes reproduced" count the re-makings that matched the manifest's ``array_hash`` and
     ``file_sha256`` ("n of m"; a ``verify`` writes no file). Empty where there are no records yet."""
     from znsac.generate import SAMPLED_KINDS, reproductions
-    from znsac.train import mkl_intel_preloaded
+    from znsac.train import ISA_CPU_FLAGS, mkl_intel_preloaded
 
     rows = []
     for r in reproductions(repo_path(manifest)):
@@ -845,7 +845,7 @@ def reproduction_table(manifest: str | os.PathLike = MANIFEST) -> pd.DataFrame:
             "dataset": f"{parts['env']}-{parts['kind']}",
             "forward pass": r.get("arithmetic", "native") if parts["kind"] in SAMPLED_KINDS else "none",
             "CPU": f"{cpu.get('model_name', 'unknown')} (family {cpu.get('family', '?')}, model {cpu.get('model', '?')})",
-            "ISA": " ".join(cpu.get("isa", [])) or "none of " + ", ".join(("avx2", "avx512f")),
+            "ISA": " ".join(cpu.get("isa", [])) or "none of " + ", ".join(ISA_CPU_FLAGS),
             "MKL's Intel kernels": mkl_intel_preloaded(r.get("environment", {}).get("LD_PRELOAD")),
             "arrays": bool(r["arrays_reproduced"]), "file": r.get("file_reproduced"), "date": r["time"][:10]})
     cols = ["dataset", "forward pass", "CPU", "ISA", "MKL's Intel kernels", "re-makings", "arrays reproduced",
