@@ -7,6 +7,9 @@
     python study/pipeline.py preload                the LD_PRELOAD a sweep gets here (``sweep_env``; empty: none)
     python study/pipeline.py supersede              move the runs on datasets the manifest has since replaced
                                                     out of data/results (``supersede``), so the queue retrains them
+    python study/pipeline.py convert TASK           re-make TASK's medium, expert and medium-expert in the portable
+                                                    arithmetic, then ``supersede`` (``convert``): the runs on the
+                                                    old ones leave data/results, and the queue trains them again
     python study/pipeline.py stage                  ``git add`` the files of the finished runs not yet committed
                                                     (``stage_finished``): unfinished runs and checkpoints stay out
 
@@ -502,6 +505,36 @@ def supersede(results_dir: Path = REPO / "data" / "results", to: Path = REPO / "
     return [dst for _, dst in moves]
 
 
+def convert(task: str, workers: int = 1, results_dir: Path = REPO / "data" / "results",
+            to: Path = REPO / "data" / "superseded_results") -> list[Path]:
+    """Re-make ``task``'s datasets sampled from a policy (``generate.SAMPLED_KINDS``) in the portable arithmetic
+    (``generate.ARITHMETICS``), replacing their manifest entries, then move the runs trained on the old ones out of
+    ``results_dir`` (``supersede``), and return where those went.
+
+    The way out for a machine that does not reproduce a task's native datasets (the AMD EPYC of sessions 10-18:
+    MKL's matmul code is picked by CPU, and only AVX-512 Xeons draw the committed arrays): the portable datasets
+    regenerate on any CPU, and the queue then trains the task's runs here, the superseded ones again. All three
+    kinds at once, in one ``make_all`` (medium-expert reuses the medium and expert arrays it has just made), so that
+    the task's medium-expert stays its medium followed by its expert, as D4RL's is. Its cost: the medium and expert
+    collections (the portable ant-medium took 927 s of a core on that EPYC, beside a training), the superseded runs'
+    compute, and the book's pages on that task lose those runs until they are trained again. Run it again after a stop: a kind already portable is made again and reproduced. A task
+    whose three are portable already is refused (``ConfigError``), and nothing is made or moved."""
+    from znsac import generate
+    from znsac.data import TASKS
+    from znsac.errors import ConfigError
+
+    if task not in TASKS:
+        raise ConfigError(f"task: must be one of {', '.join(TASKS)}, got {task!r}")
+    entries = generate.manifest_datasets(generate.DEFAULT_MANIFEST)
+    names = [f"znsac-{task}-{kind}-v5" for kind in generate.SAMPLED_KINDS]
+    if all(entries.get(n, {}).get("arithmetic") == "portable" for n in names):
+        raise ConfigError(f"convert {task}: {', '.join(names)} are portable already in {generate.DEFAULT_MANIFEST}; "
+                          "nothing was made or moved")
+    say(f"convert {task}: making {', '.join(generate.SAMPLED_KINDS)} in the portable arithmetic")
+    say(f"convert {task}: {generate.make_all(tasks=[task], kinds=list(generate.SAMPLED_KINDS), progress=False, workers=workers, arithmetic='portable')}")
+    return supersede(results_dir, to)
+
+
 def stage_finished(dirs: Sequence[Path] = (REPO / "data" / "results", REPO / "data" / "superseded_results"),
                    repo: Path = REPO) -> list[Path]:
     """``git add`` the untracked files of every finished run (a ``done.json`` beside them) under ``dirs`` in the
@@ -543,6 +576,8 @@ def main(argv: list[str]) -> None:
         queue(path, until=until, make_data=make_data)
     elif argv == ["supersede"]:
         supersede()
+    elif len(argv) == 2 and argv[0] == "convert":
+        convert(argv[1])
     elif argv == ["stage"]:
         stage_finished()
     elif argv == ["preload"]:  # for study/run.sh sweep: the LD_PRELOAD a sweep gets (empty: none); what it says, on stderr

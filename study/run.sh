@@ -16,6 +16,8 @@
 #   study/run.sh status                       where the behaviour runs and the sweeps stand
 #   study/run.sh supersede                    after a dataset is re-made in another recipe: its old runs leave
 #                                             data/results for data/superseded_results, and the queue retrains them
+#   study/run.sh convert TASK                 TASK's medium, expert, medium-expert re-made portable, then supersede
+#                                             (a machine that does not reproduce the native ones; pipeline.convert)
 #   study/run.sh stage                        git add the finished runs' records not yet committed (no checkpoints,
 #                                             no unfinished runs), for the session's closing commit
 #
@@ -80,6 +82,9 @@ case "${1:-}" in
     du -sh "data/runpacks/$task-s0" ;;
   supersede)
     $PY study/pipeline.py supersede ;;
+  convert)
+    nohup $PY study/pipeline.py convert "$2" >> "$RUNS/logs/convert-$2.log" 2>&1 &
+    echo "convert $2: pid $!, log $RUNS/logs/convert-$2.log" ;;
   stage)
     $PY study/pipeline.py stage ;;
   status)
@@ -95,5 +100,5 @@ case "${1:-}" in
     done
     .venv/bin/znsac sweep status --results data/results 2>/dev/null || true ;;
   *)
-    sed -n '2,20p' "$0"; exit 2 ;;
+    sed -n '2,22p' "$0"; exit 2 ;;
 esac

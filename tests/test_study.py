@@ -655,3 +655,29 @@ def test_stage_adds_the_files_of_finished_runs_only(pipeline, tmp_path):
     assert pipeline.stage_finished([repo / "results"], repo) == []  # committed: nothing new
     assert git("status", "--short", "results").split() == ["??", "results/table1/reduced/a__seed1/"]
     assert training.is_dir()
+
+
+def test_convert_remakes_a_tasks_three_sampled_kinds_portable_at_once_then_supersedes(pipeline, monkeypatch, tmp_path):
+    """One make_all for medium, expert and medium-expert (so medium-expert is the medium followed by the expert),
+    then supersede; a task already portable, or an unknown one, is refused with nothing made."""
+    import json
+
+    from znsac.errors import ConfigError
+
+    manifest = tmp_path / "manifest.json"
+    entries = generate.manifest_datasets(generate.DEFAULT_MANIFEST)
+    manifest.write_text(json.dumps({"datasets": entries}))
+    monkeypatch.setattr(generate, "DEFAULT_MANIFEST", manifest)
+    calls = []
+    monkeypatch.setattr(generate, "make_all", lambda **kw: calls.append(("make_all", kw)) or {"made": [], "skipped": []})
+    monkeypatch.setattr(pipeline, "supersede", lambda results_dir, to: calls.append(("supersede", results_dir, to)) or [])
+    assert pipeline.convert("hopper", results_dir=tmp_path / "r", to=tmp_path / "s") == []
+    assert calls == [("make_all", {"tasks": ["hopper"], "kinds": ["medium", "medium-expert", "expert"], "progress": False,
+                                   "workers": 1, "arithmetic": "portable"}),
+                     ("supersede", tmp_path / "r", tmp_path / "s")]
+    calls.clear()
+    with pytest.raises(ConfigError, match=r"convert halfcheetah: znsac-halfcheetah-medium-v5, .* are portable already"):
+        pipeline.convert("halfcheetah")
+    with pytest.raises(ConfigError, match="task: must be one of hopper, halfcheetah, walker2d, ant, got 'humanoid'"):
+        pipeline.convert("humanoid")
+    assert calls == []
