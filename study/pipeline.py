@@ -481,18 +481,18 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
 def supersede(results_dir: Path = REPO / "data" / "results", to: Path = REPO / "data" / "superseded_results"
               ) -> list[Path]:
     """Move every finished run under ``results_dir`` that trained on other arrays than the manifest holds for its
-    dataset (``sweep.finished_on_other_arrays``) to the same place under ``to``, and return the new places. The step of a
+    dataset (``generate.other_arrays``, as ``sweep.finished_on_other_arrays``) to the same place under ``to``, and return the new places. The step of a
     dataset re-made in another recipe (``znsac data make hopper-medium --arithmetic portable``): the study's pages
     would read them as runs of the dataset (``book.find_study_runs`` leaves out only other draws of the recipe
     the manifest holds), and a sweep, seeing their ``done.json``, would not train them again on the new one (it names them: ``SweepReport.other_arrays``).
     Moved, they are kept, out of the sweeps' and the pages' way. Nothing is moved if one
     of them is already under ``to`` (a ``ConfigError`` names it)."""
-    from znsac import book, sweep
+    from znsac import book, generate
     from znsac.errors import ConfigError
-    from znsac.generate import manifest_datasets
 
-    entries = manifest_datasets(book.MANIFEST)
-    stale = [r.path for r in book._finished([results_dir]) if sweep.finished_on_other_arrays(r.path, entries)]
+    entries = generate.manifest_datasets(book.MANIFEST)
+    stale = [r.path for r in book._finished([results_dir])
+             if generate.other_arrays(*generate.run_dataset(r.config, r.meta, entries))]
     moves = [(Path(p), to / Path(p).relative_to(results_dir)) for p in sorted(stale)]
     taken = [dst for _, dst in moves if dst.exists()]
     if taken:

@@ -1077,7 +1077,8 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
         + (f" ({shared} of them in another grid)" if shared else "") + f", {len(todo)} to train "
         f"({backend} backend)")
     entries = generate.manifest_datasets(generate.DEFAULT_MANIFEST) if report.skipped else {}
-    found = {r.name: Path(report.elsewhere.get(r.name, r.out)) for r in runs if r.name in report.skipped}
+    skipped = set(report.skipped)
+    found = {r.name: Path(report.elsewhere.get(r.name, r.out)) for r in runs if r.name in skipped}
     report.other_arrays = [name for name, d in found.items() if finished_on_other_arrays(d, entries)]
     if report.other_arrays:
         log(f"znsac sweep: {len(report.other_arrays)} of the finished runs trained on other arrays than "
