@@ -179,6 +179,28 @@ def test_final_metric_averages_the_last_or_first_fraction_of_each_run():
     assert first.to_dict() == {"a": 1.0, "b": 101.0}  # mean of the first 3
     assert book.final_metric(frame, "alpha", 0.01)["alpha"].tolist() == [9.0, 109.0]  # at least one row
 
+def test_weight_table_sets_the_z_scores_weight_beside_the_fixed_lambdas_per_dataset(tmp_path):
+    # SAC-BC's weight 0.01 on both datasets; ZNSAC-BC's 0.06 on expert (6x) and 0.01 on medium (1x)
+    for algo, dataset, weights, score in (("sac_bc", "halfcheetah-expert", (0.02, 0.01), 70.0),
+                                          ("znsac_bc", "halfcheetah-expert", (0.02, 0.06), 1.0),
+                                          ("sac_bc", "halfcheetah-medium", (0.05, 0.01), 40.0),
+                                          ("znsac_bc", "halfcheetah-medium", (0.01, 0.01), 42.0)):
+        for seed in (0, 1):
+            run = fake_run(tmp_path, algo, dataset, seed, 1000, [0.0, score + seed, score - seed])
+            rows = [{"step": 500 * (i + 1), "rl_weight": w, "q_mean": 2.5 / w} for i, w in enumerate(weights)]
+            results.atomic_write_text(run / results.METRICS_FILE, results.rows_to_csv(rows))
+    runs = book.Runs("study", book.find_study_runs(tmp_path, [("sac_bc", "mean_abs"), ("sac_bc", "zscore")]))
+    sac, zn = book.variant_label("sac_bc", "mean_abs"), book.variant_label("sac_bc", "zscore")
+    t = book.weight_table(runs.evals(), runs.metrics(), sac, zn, fraction=0.5)  # the last of 2 rows
+    assert t["dataset"].tolist() == [book.canonical_dataset(d) for d in ("halfcheetah-expert", "halfcheetah-medium")]
+    assert t["weight ratio"].tolist() == pytest.approx([6.0, 1.0])
+    assert t[f"score {sac}"].tolist() == pytest.approx([70.0, 40.0])  # final 2 evals, mean over seeds
+    assert t["score difference"].tolist() == pytest.approx([-69.0, 2.0])
+    assert t[f"Q {zn}"].tolist() == pytest.approx([2.5 / 0.06, 250.0])
+    assert book.weight_table(runs.evals(), runs.metrics(), sac, "TD3-BC").empty  # no runs of one side
+    assert book.weight_table(runs.evals().iloc[:0], runs.metrics(), sac, zn).empty
+
+
 def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5, precision="fp32", dataset_meta=None):
     cfg = Config(algo=algo, dataset=dataset, seed=seed, steps=steps, final_evals=2, rho=rho, precision=precision)
     run = root / book.run_dir_name(cfg)
@@ -414,25 +436,25 @@ def test_behaviour_table_and_curves(tmp_path):
 def test_study_progress_counts_finished_and_shared_runs(tmp_path):
     from znsac import sweep
 
-    assert book.study_progress(tmp_path)["finished"].tolist() == [0, 0, 0, 0, 0]
-    assert book.study_progress(tmp_path)["of them bf16"].tolist() == [0, 0, 0, 0, 0]
+    assert book.study_progress(tmp_path)["finished"].tolist() == [0, 0, 0, 0, 0, 0]
+    assert book.study_progress(tmp_path)["of them bf16"].tolist() == [0, 0, 0, 0, 0, 0]
     for seed in (0, 1, 2):
         (spec,) = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium", algos="td3_bc", seeds=str(seed))
         spec.out.mkdir(parents=True)
         results.atomic_write_json(spec.out / results.CONFIG_FILE, {"config": spec.config.to_dict(), "meta": {}})
         results.atomic_write_json(spec.out / results.DONE_FILE, {"status": "done", "steps": spec.config.steps})
     p = book.study_progress(tmp_path).set_index("grid", append=True)
-    table1, baselines, ablation, rho, alpha_fixed = p["finished"].tolist()
-    assert (table1, baselines, rho, alpha_fixed) == (3, 0, 0, 0)  # a fixed temperature is another run
+    table1, baselines, ablation, rho, alpha_fixed, rho_expert = p["finished"].tolist()
+    assert (table1, baselines, rho, alpha_fixed, rho_expert) == (3, 0, 0, 0, 0)  # a fixed temperature is another run
     assert ablation == 3  # TD3-BC at rho 2.5 on hopper-medium is also the ablation's fixed-lambda TD3-BC
-    assert p["runs"].tolist() == [180, 120, 36, 90, 18]
+    assert p["runs"].tolist() == [180, 120, 36, 90, 18, 6]
     assert p["datasets complete"].tolist()[0] == "0 of 20"
     # a run on another draw of the committed dataset is not the study's (find_study_runs)
     entry, md = hopper_medium_recipe()
     for arrays, counted in (("f" * 64, 2), (entry["array_hash"], 3)):
         results.atomic_write_json(spec.out / results.CONFIG_FILE, {"config": spec.config.to_dict(), "meta": {
             "dataset": {"metadata": md | {"array_hash": arrays}}}})
-        table1, _, ablation, _, _ = book.study_progress(tmp_path)["finished"].tolist()
+        table1, _, ablation, *_ = book.study_progress(tmp_path)["finished"].tolist()
         assert table1 == ablation == counted
 
 

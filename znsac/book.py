@@ -600,6 +600,35 @@ def run_scores(evals: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def weight_table(evals: pd.DataFrame, metrics: pd.DataFrame, a: str, b: str, column: str = "rl_weight",
+                 q_column: str = "q_mean", fraction: float = 0.1) -> pd.DataFrame:
+    """Per dataset with runs of both variants ``a`` and ``b`` (values of the ``variant`` column): each's
+    weight of the RL term (``column`` of the metrics, per run the mean over its final ``fraction`` of the
+    logged rows, ``final_metric``; then the mean over seeds), their ratio b / a, each's score (Table 1's
+    statistic, ``run_scores``, mean over seeds) and b - a, and each's ``q_column`` as the weight (a critic
+    that diverged shrinks the weight with it). Sorted by the ratio, largest first.
+
+    For SAC-BC (``a``, weight rho / mean|Q|, eq 7) against ZNSAC-BC (``b``, in effect rho / sigma, eq 8:
+    no gradient reaches sigma), the ratio is how many times more the z-score weighs the RL term."""
+    cols = ["dataset", f"weight {a}", f"weight {b}", "weight ratio", f"score {a}", f"score {b}", "score difference",
+            f"Q {a}", f"Q {b}"]
+    if evals.empty or metrics.empty or not {column, q_column} <= set(metrics.columns):
+        return pd.DataFrame(columns=cols)
+
+    def per_dataset(col: str) -> pd.DataFrame:
+        return final_metric(metrics, col, fraction).groupby(["dataset_name", "variant"])[col].mean().unstack()
+
+    w, q = per_dataset(column), per_dataset(q_column)
+    sc = run_scores(evals).groupby(["dataset_name", "variant"])["score"].mean().unstack()
+    if not all({a, b} <= set(f.columns) for f in (w, q, sc)):
+        return pd.DataFrame(columns=cols)
+    t = pd.DataFrame({cols[1]: w[a], cols[2]: w[b], cols[4]: sc[a], cols[5]: sc[b]}).dropna()
+    t[cols[3]] = t[cols[2]] / t[cols[1]]
+    t[cols[6]] = t[cols[5]] - t[cols[4]]
+    t = t.join(pd.DataFrame({cols[7]: q[a], cols[8]: q[b]}))
+    return t.rename_axis("dataset").reset_index()[cols].sort_values(cols[3], ascending=False, ignore_index=True)
+
+
 def verdict_text(c: stats.Comparison) -> str:
     """One line for a claim's verdict, as the chapters and the findings print it:
     ``supported: +3.1 [1.2, 5.0] points, 3 datasets, 2 of 3 won``."""
@@ -966,6 +995,7 @@ STUDY_PARTS: tuple[tuple[str, str, tuple[str, ...] | None], ...] = (
     ("Ablation: fixed lambda against the z-score, TD3-BC and SAC-BC", "ablation", None),
     ("rho sweep: SAC-BC with either normalization", "rho_sweep", None),
     ("Side study: SAC-BC and ZNSAC-BC with the temperature fixed", "alpha_fixed", None),
+    ("Side study: ZNSAC-BC with a smaller rho on halfcheetah-expert", "rho_expert", None),
 )
 
 

@@ -149,6 +149,11 @@ ABLATION_DATASETS = ("hopper-medium", "halfcheetah-medium-replay", "walker2d-med
 #: TD3-BC's alpha study (sfujim/TD3_BC, alpha in 1..4) and an order of magnitude around 2.5.
 ABLATION_RHOS = (2.5,)
 RHO_SWEEP_RHOS = (0.5, 1.0, 2.5, 5.0, 10.0)
+#: The dataset and the rho values of the rho_expert grid: ZNSAC-BC fails on our halfcheetah-expert at rho = 2.5,
+#: where its weight rho / sigma is several times SAC-BC's rho / mean|Q| (the ablation page's side study), and
+#: these rho values bring its weight down to SAC-BC's order.
+RHO_EXPERT_DATASET = "halfcheetah-expert"
+RHO_EXPERT_RHOS = (0.5, 1.0)
 #: The temperature of the alpha_fixed grid: Spinning Up's SAC default (a fixed alpha = 0.2), of the order of
 #: the 0.42 at which SAC-BC's automatic tuning settles on our hopper-medium.
 FIXED_ALPHA = 0.2
@@ -169,6 +174,11 @@ GRIDS: dict[str, Grid] = {
                         "breaks ZNSAC-BC? (not in the paper)",
                         algos=("sac_bc",), datasets=ABLATION_DATASETS, q_normalizations=("mean_abs", "zscore"),
                         rhos=ABLATION_RHOS, fixed=(("auto_alpha", False), ("alpha_init", FIXED_ALPHA))),
+    "rho_expert": Grid("rho_expert", "ZNSAC-BC (SAC-BC with the z-score) with a smaller rho on halfcheetah-expert, "
+                       "where it fails at rho = 2.5: is its larger weight of the RL term, rho / sigma, what breaks it? "
+                       "(not in the paper)",
+                       algos=("sac_bc",), datasets=(RHO_EXPERT_DATASET,), q_normalizations=("zscore",),
+                       rhos=RHO_EXPERT_RHOS),
     "bf16_check": Grid("bf16_check", "every offline algorithm with bf16 autocast on the ablation's three datasets: "
                        "the side-by-side with Table 1's fp32 runs (same seeds) that bf16 must pass, algorithm by "
                        "algorithm, before it is used for that algorithm's study numbers (BCQ, whose step is its "
