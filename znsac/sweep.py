@@ -149,10 +149,10 @@ ABLATION_DATASETS = ("hopper-medium", "halfcheetah-medium-replay", "walker2d-med
 #: TD3-BC's alpha study (sfujim/TD3_BC, alpha in 1..4) and an order of magnitude around 2.5.
 ABLATION_RHOS = (2.5,)
 RHO_SWEEP_RHOS = (0.5, 1.0, 2.5, 5.0, 10.0)
-#: The dataset and the rho values of the rho_expert grid: ZNSAC-BC fails on our halfcheetah-expert at rho = 2.5,
-#: where its weight rho / sigma is several times SAC-BC's rho / mean|Q| (the ablation page's side study), and
-#: these rho values bring its weight down to SAC-BC's order.
+#: The dataset of the rho_expert grid: ZNSAC-BC fails on our halfcheetah-expert at rho = 2.5, where its weight
+#: rho / sigma is several times SAC-BC's rho / mean|Q| (the ablation page's side study on the weight).
 RHO_EXPERT_DATASET = "halfcheetah-expert"
+#: The rho values of the rho_expert grid, ZNSAC-BC's only: they bring its weight down to SAC-BC's order there.
 RHO_EXPERT_RHOS = (0.5, 1.0)
 #: The temperature of the alpha_fixed grid: Spinning Up's SAC default (a fixed alpha = 0.2), of the order of
 #: the 0.42 at which SAC-BC's automatic tuning settles on our hopper-medium.
