@@ -996,6 +996,7 @@ STUDY_PARTS: tuple[tuple[str, str, tuple[str, ...] | None], ...] = (
     ("rho sweep: SAC-BC with either normalization", "rho_sweep", None),
     ("Side study: SAC-BC and ZNSAC-BC with the temperature fixed", "alpha_fixed", None),
     ("Side study: ZNSAC-BC with a smaller rho on halfcheetah-expert", "rho_expert", None),
+    ("Side study: SAC-BC with a larger rho on halfcheetah-expert", "rho_expert_sac_bc", None),
 )
 
 

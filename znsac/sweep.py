@@ -154,6 +154,9 @@ RHO_SWEEP_RHOS = (0.5, 1.0, 2.5, 5.0, 10.0)
 RHO_EXPERT_DATASET = "halfcheetah-expert"
 #: The rho values of the rho_expert grid, ZNSAC-BC's only: they bring its weight down to SAC-BC's order there.
 RHO_EXPERT_RHOS = (0.5, 1.0)
+#: The rho of the rho_expert_sac_bc grid, SAC-BC's only: 2.5 times the ratio of the two weights measured there at
+#: rho = 2.5 (6.6, session 19), rounded, so that SAC-BC's weight rho / mean|Q| starts near ZNSAC-BC's.
+RHO_EXPERT_SAC_BC_RHOS = (16.0,)
 #: The temperature of the alpha_fixed grid: Spinning Up's SAC default (a fixed alpha = 0.2), of the order of
 #: the 0.42 at which SAC-BC's automatic tuning settles on our hopper-medium.
 FIXED_ALPHA = 0.2
@@ -179,6 +182,10 @@ GRIDS: dict[str, Grid] = {
                        "(not in the paper)",
                        algos=("sac_bc",), datasets=(RHO_EXPERT_DATASET,), q_normalizations=("zscore",),
                        rhos=RHO_EXPERT_RHOS),
+    "rho_expert_sac_bc": Grid("rho_expert_sac_bc", "SAC-BC with a larger rho on halfcheetah-expert, the mirror of "
+                              "rho_expert: does SAC-BC with a weight of ZNSAC-BC's size fail too? (not in the paper)",
+                              algos=("sac_bc",), datasets=(RHO_EXPERT_DATASET,), q_normalizations=("mean_abs",),
+                              rhos=RHO_EXPERT_SAC_BC_RHOS),
     "bf16_check": Grid("bf16_check", "every offline algorithm with bf16 autocast on the ablation's three datasets: "
                        "the side-by-side with Table 1's fp32 runs (same seeds) that bf16 must pass, algorithm by "
                        "algorithm, before it is used for that algorithm's study numbers (BCQ, whose step is its "
