@@ -26,9 +26,12 @@ book: $(STAMP)
 	  || echo "make: npm unavailable: the book's equations will load MathJax from its CDN when viewed"
 	$(BIN)/jupyter-book build . --all -W -n --keep-going
 
-# Unit tests and the notebooks' nbval checks.
+# Unit tests and the notebooks' nbval checks, in TEST_WORKERS processes (pytest-xdist; the machines here have
+# 2 cores). --dist loadfile keeps each test file in one process, so that a file's session fixtures (the book
+# built once for test_book.py) are made once; TEST_WORKERS=0 runs them in this process.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench.py
