@@ -386,12 +386,27 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
     return "made"
 
 
+#: The queue lines already named as skipped for a grid this process does not know (each is said once).
+_UNKNOWN_GRID_LINES: set[str] = set()
+
+
 def _read_queue(path: Path) -> list[tuple[str, str, list[str]]]:
+    """The lines of the queue file ``path``: (grid, dataset patterns, algos). A line whose grid this process's
+    code does not know is left out, and said once: the file is re-read after every sweep, so it can be newer
+    than the code a long-running queue imported (a grid added since), and the queue goes on with the others."""
+    from znsac import sweep
+
     lines = []
     for raw in path.read_text().splitlines():
         line = raw.split("#", 1)[0].strip()
         if line:
             grid, datasets, *algos = line.split()
+            if grid not in sweep.GRIDS:
+                if line not in _UNKNOWN_GRID_LINES:
+                    _UNKNOWN_GRID_LINES.add(line)
+                    say(f"line '{line}' skipped: grid {grid!r} is unknown to the code this queue runs (a queue file "
+                        "newer than the process: start the queue again to run it)")
+                continue
             lines.append((grid, datasets, algos[0].split(",") if algos else []))
     return lines
 

@@ -402,6 +402,18 @@ def test_a_line_the_code_cannot_read_is_skipped_with_its_reason_and_the_queue_go
                        "(td3_bc, znsac_bc)"]
 
 
+def test_a_line_of_a_grid_the_code_does_not_know_is_left_out_and_said_once(pipeline, monkeypatch, tmp_path):
+    q = tmp_path / "queue.txt"  # a queue file newer than the process reading it: a grid added since it started
+    q.write_text("no_such_grid halfcheetah-expert\ntable1 hopper-medium a\n")
+    said = []
+    monkeypatch.setattr(pipeline, "say", said.append)
+    monkeypatch.setattr(pipeline, "_UNKNOWN_GRID_LINES", set())
+    for _ in range(2):
+        assert pipeline._read_queue(q) == [("table1", "hopper-medium", ["a"])]
+    assert said == ["line 'no_such_grid halfcheetah-expert' skipped: grid 'no_such_grid' is unknown to the code this "
+                    "queue runs (a queue file newer than the process: start the queue again to run it)"]
+
+
 def test_the_file_is_read_again_after_every_sweep(pipeline, monkeypatch, tmp_path):
     q = tmp_path / "queue.txt"
     q.write_text("table1 hopper-medium a\n")
