@@ -605,8 +605,8 @@ def weight_table(evals: pd.DataFrame, metrics: pd.DataFrame, a: str, b: str, col
     """Per dataset with runs of both variants ``a`` and ``b`` (values of the ``variant`` column): each's
     weight of the RL term (``column`` of the metrics, per run the mean over its final ``fraction`` of the
     logged rows, ``final_metric``; then the mean over seeds), their ratio b / a, each's score (Table 1's
-    statistic, ``run_scores``, mean over seeds) and b - a, and each's ``q_column`` as the weight (a critic
-    that diverged shrinks the weight with it). Sorted by the ratio, largest first.
+    statistic, ``run_scores``, mean over seeds) and b - a, and each's ``q_column`` over the same rows (a
+    critic that diverged shrinks the weight with it). Sorted by the ratio, largest first.
 
     For SAC-BC (``a``, weight rho / mean|Q|, eq 7) against ZNSAC-BC (``b``, in effect rho / sigma, eq 8:
     no gradient reaches sigma), the ratio is how many times more the z-score weighs the RL term."""
