@@ -155,7 +155,7 @@ RHO_EXPERT_DATASET = "halfcheetah-expert"
 #: The rho values of the rho_expert grid, ZNSAC-BC's only: they bring its weight down to SAC-BC's order there.
 RHO_EXPERT_RHOS = (0.5, 1.0)
 #: The rho of the rho_expert_sac_bc grid, SAC-BC's only: 2.5 times the ratio of the two weights measured there at
-#: rho = 2.5 (6.6, session 19), rounded, so that SAC-BC's weight rho / mean|Q| starts near ZNSAC-BC's.
+#: rho = 2.5 (the ablation page's weight table), rounded, so that SAC-BC's weight rho / mean|Q| starts near ZNSAC-BC's.
 RHO_EXPERT_SAC_BC_RHOS = (16.0,)
 #: The temperature of the alpha_fixed grid: Spinning Up's SAC default (a fixed alpha = 0.2), of the order of
 #: the 0.42 at which SAC-BC's automatic tuning settles on our hopper-medium.
