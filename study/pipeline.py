@@ -386,28 +386,43 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
     return "made"
 
 
-#: The queue lines already named as skipped for a grid this process does not know (each is said once).
-_UNKNOWN_GRID_LINES: set[str] = set()
+#: The queue lines already named as skipped, unreadable to this process's code (each is said once).
+_SKIPPED_LINES: set[str] = set()
+
+
+def _unreadable(grid: str, algos: list[str]) -> str | None:
+    """Why this process's code cannot run a queue line of ``grid`` and ``algos``, or None: a grid it does not
+    know, or an algorithm not in the grid's runs (``sweep.run_algos``)."""
+    from znsac import sweep
+
+    if grid not in sweep.GRIDS:
+        return (f"grid {grid!r} is unknown to the code this queue runs (a queue file newer than the process: start "
+                "the queue again to run it)")
+    named = sweep.run_algos(sweep.GRIDS[grid])
+    unknown = [a for a in algos if a not in named]
+    if unknown:
+        return f"algos: {', '.join(unknown)} not in grid {grid} ({', '.join(named)})"
+    return None
 
 
 def _read_queue(path: Path) -> list[tuple[str, str, list[str]]]:
-    """The lines of the queue file ``path``: (grid, dataset patterns, algos). A line whose grid this process's
-    code does not know is left out, and said once: the file is re-read after every sweep, so it can be newer
-    than the code a long-running queue imported (a grid added since), and the queue goes on with the others."""
-    from znsac import sweep
-
+    """The lines of the queue file ``path``: (grid, dataset patterns, algos). A line this process's code cannot
+    run (``_unreadable``: a typo, or a grid added since the process started) is left out, and said once with its
+    reason: the file is re-read after every sweep, so it can be newer than the code a long-running queue
+    imported, and the queue goes on with the other lines."""
     lines = []
     for raw in path.read_text().splitlines():
         line = raw.split("#", 1)[0].strip()
         if line:
-            grid, datasets, *algos = line.split()
-            if grid not in sweep.GRIDS:
-                if line not in _UNKNOWN_GRID_LINES:
-                    _UNKNOWN_GRID_LINES.add(line)
-                    say(f"line '{line}' skipped: grid {grid!r} is unknown to the code this queue runs (a queue file "
-                        "newer than the process: start the queue again to run it)")
+            grid, datasets, *rest = line.split()
+            algos = rest[0].split(",") if rest else []
+            reason = _unreadable(grid, algos)
+            if reason is not None:
+                if line not in _SKIPPED_LINES:
+                    _SKIPPED_LINES.add(line)
+                    say(f"line '{line}' skipped: {reason}")
                 continue
-            lines.append((grid, datasets, algos[0].split(",") if algos else []))
+            lines.append((grid, datasets, algos))
     return lines
 
 
@@ -430,7 +445,6 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
     than wait: ``data_for_queue`` with a deadline leaves datasets unmade when the made ones hold enough
     work, and an estimate that proves long must not leave both cores waiting."""
     from znsac import train
-    from znsac.errors import ConfigError
 
     native = train.native_bf16("cpu")
     if not native:
@@ -451,13 +465,8 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
             grid = grid_here(line_grid, native)
             if key in tried or grid is None:
                 continue
-            try:
-                made, missing = _made_and_missing(grid, patterns)
-                left = _runs_left(grid, made, algos)
-            except ConfigError as e:  # a line this code cannot read (a typo, or a queue file newer than the code)
-                say(f"line '{grid} {patterns}{' ' + ','.join(algos) if algos else ''}' skipped: {e}")
-                tried.add(key)
-                continue
+            made, missing = _made_and_missing(grid, patterns)
+            left = _runs_left(grid, made, algos)
             if left:
                 todo = (grid, made, algos, key)
                 break

@@ -57,7 +57,7 @@ def fake_study(mod, monkeypatch, made: dict[str, bool], left: dict[tuple, int], 
 
 def test_queue_runs_lines_in_order_on_made_datasets_and_waits_for_the_rest(pipeline, monkeypatch, tmp_path):
     q = tmp_path / "queue.txt"
-    q.write_text("# comment\ntable1 hopper-medium a\nbf16_check walker2d-medium\ntable1 hopper-* a,b\n")
+    q.write_text("# comment\ntable1 hopper-medium td3_bc\nbf16_check walker2d-medium\ntable1 hopper-* td3_bc,sac_bc\n")
     made = {"hopper-medium": True, "hopper-random": True, "walker2d-medium": False}
     left = {("table1", "hopper-medium"): 3, ("table1", "hopper-random"): 3, ("bf16_check", "walker2d-medium"): 6}
     calls, sleeps = fake_study(pipeline, monkeypatch, made, left)
@@ -72,8 +72,8 @@ def test_without_native_bf16_twin_lines_run_their_fp32_grid_and_bf16_check_lines
                                                                                              tmp_path):
     """On a CPU that emulates bf16 (slower than fp32 there) the queue trains no bf16 run."""
     q = tmp_path / "queue.txt"
-    q.write_text("bf16_check hopper-medium a\ntable1_bf16 hopper-medium b\nrho_sweep_bf16 hopper-medium b\n"
-                 "table1 hopper-random a\n")
+    q.write_text("bf16_check hopper-medium td3_bc\ntable1_bf16 hopper-medium sac_bc\nrho_sweep_bf16 hopper-medium sac_bc\n"
+                 "table1 hopper-random td3_bc\n")
     made = {"hopper-medium": True, "hopper-random": True}
     left = {("bf16_check", "hopper-medium"): 3, ("table1", "hopper-medium"): 3, ("rho_sweep", "hopper-medium"): 5,
             ("table1", "hopper-random"): 3}
@@ -94,8 +94,8 @@ def test_without_native_bf16_twin_lines_run_their_fp32_grid_and_bf16_check_lines
 def test_the_data_job_makes_the_queues_datasets_in_its_order_and_none_without_runs_left(pipeline, monkeypatch,
                                                                                           tmp_path):
     q = tmp_path / "queue.txt"
-    q.write_text("table1 hopper-medium a\nbf16_check walker2d-medium-expert a\ntable1_bf16 hopper-* b\n"
-                 "table1 walker2d-medium-expert,hopper-expert a\n")
+    q.write_text("table1 hopper-medium td3_bc\nbf16_check walker2d-medium-expert td3_bc\ntable1_bf16 hopper-* sac_bc\n"
+                 "table1 walker2d-medium-expert,hopper-expert td3_bc\n")
     left = {("table1", "hopper-medium"): 1, ("bf16_check", "walker2d-medium-expert"): 3,
             ("table1", "hopper-expert"): 2, ("table1", "hopper-random"): 3, ("table1_bf16", "hopper-random"): 3,
             ("table1", "hopper-medium-expert"): 1, ("table1", "walker2d-medium-expert"): 0}
@@ -201,7 +201,7 @@ def test_a_queue_that_makes_data_makes_the_next_dataset_rather_than_wait(pipelin
     from znsac import generate
 
     q = tmp_path / "queue.txt"
-    q.write_text("table1 hopper-medium a\ntable1 walker2d-medium a\n")
+    q.write_text("table1 hopper-medium td3_bc\ntable1 walker2d-medium td3_bc\n")
     made = {"hopper-medium": True, "walker2d-medium": False}
     left = {("table1", "hopper-medium"): 3, ("table1", "walker2d-medium"): 3}
     calls, sleeps = fake_study(pipeline, monkeypatch, made, left)
@@ -267,7 +267,7 @@ def test_a_machine_that_does_not_reproduce_the_native_sampled_datasets_makes_the
     assert said[-1] == "the queue's datasets are made, but for those sampled in the native arithmetic"
     # a queue that makes data learns the same: it tries hopper-medium once, then makes walker2d-random
     q = tmp_path / "queue.txt"
-    q.write_text("table1 hopper-medium a\ntable1 walker2d-random a\n")
+    q.write_text("table1 hopper-medium td3_bc\ntable1 walker2d-random td3_bc\n")
     tries.clear()
     fresh = importlib.util.module_from_spec(SPEC)
     SPEC.loader.exec_module(fresh)  # another process: it has learnt nothing yet
@@ -313,7 +313,7 @@ def test_a_machine_that_refuses_a_random_dataset_makes_none_and_trains_on_none(p
     assert said[-1] == "data stopped: this machine does not reproduce the committed datasets"
     # the queue that would make the next dataset tries once, then waits like any other
     q = tmp_path / "queue.txt"
-    q.write_text("table1 hopper-random a\n")
+    q.write_text("table1 hopper-random td3_bc\n")
     calls, sleeps = fake_study(pipeline, monkeypatch, {"hopper-random": False}, {("table1", "hopper-random"): 3})
     monkeypatch.setattr(pipeline, "_not_made", lambda names: names)
     monkeypatch.setattr(pipeline.time, "time", lambda: 0.0)
@@ -367,7 +367,7 @@ def test_queue_data_first_makes_the_datasets_then_runs_the_queue_in_one_process(
 
 def test_a_line_that_keeps_runs_left_is_not_retried_and_the_queue_ends(pipeline, monkeypatch, tmp_path):
     q = tmp_path / "queue.txt"
-    q.write_text("table1 hopper-medium a\nablation hopper-medium\n")
+    q.write_text("table1 hopper-medium td3_bc\nablation hopper-medium\n")
     made = {"hopper-medium": True}
     left = {("table1", "hopper-medium"): 3, ("ablation", "hopper-medium"): 2}
     calls, sleeps = fake_study(pipeline, monkeypatch, made, left,
@@ -378,51 +378,42 @@ def test_a_line_that_keeps_runs_left_is_not_retried_and_the_queue_ends(pipeline,
 
 def test_a_line_the_code_cannot_read_is_skipped_with_its_reason_and_the_queue_goes_on(pipeline, monkeypatch,
                                                                                        tmp_path):
-    from znsac.errors import ConfigError
-
-    q = tmp_path / "queue.txt"
-    q.write_text("bf16_check hopper-medium sac_bc\ntable1 hopper-medium a\n")
+    q = tmp_path / "queue.txt"  # an algorithm not in the grid (a typo), then a runnable line
+    q.write_text("ablation hopper-medium td3_bc,bcq\ntable1 hopper-medium td3_bc\n")
     made = {"hopper-medium": True}
-    left = {("bf16_check", "hopper-medium"): 3, ("table1", "hopper-medium"): 3}
+    left = {("ablation", "hopper-medium"): 3, ("table1", "hopper-medium"): 3}
     calls, sleeps = fake_study(pipeline, monkeypatch, made, left)
-    counted = pipeline._runs_left
-
-    def runs_left(grid, datasets, algos):  # a queue process older than the grid it reads
-        if grid == "bf16_check":
-            raise ConfigError("algos: sac_bc not in grid bf16_check (td3_bc, znsac_bc)")
-        return counted(grid, datasets, algos)
-
     said = []
-    monkeypatch.setattr(pipeline, "_runs_left", runs_left)
     monkeypatch.setattr(pipeline, "say", said.append)
+    monkeypatch.setattr(pipeline, "_SKIPPED_LINES", set())
     pipeline.queue(q)
     assert calls == [("table1", ("hopper-medium",))] and sleeps == []
     skipped = [m for m in said if "skipped" in m]
-    assert skipped == ["line 'bf16_check hopper-medium sac_bc' skipped: algos: sac_bc not in grid bf16_check "
-                       "(td3_bc, znsac_bc)"]
+    assert skipped == ["line 'ablation hopper-medium td3_bc,bcq' skipped: algos: bcq not in grid ablation "
+                       "(td3_bc, sac_bc, znsac_bc)"]  # once, though the file is read after every sweep
 
 
 def test_a_line_of_a_grid_the_code_does_not_know_is_left_out_and_said_once(pipeline, monkeypatch, tmp_path):
     q = tmp_path / "queue.txt"  # a queue file newer than the process reading it: a grid added since it started
-    q.write_text("no_such_grid halfcheetah-expert\ntable1 hopper-medium a\n")
+    q.write_text("no_such_grid halfcheetah-expert\ntable1 hopper-medium td3_bc\n")
     said = []
     monkeypatch.setattr(pipeline, "say", said.append)
-    monkeypatch.setattr(pipeline, "_UNKNOWN_GRID_LINES", set())
+    monkeypatch.setattr(pipeline, "_SKIPPED_LINES", set())
     for _ in range(2):
-        assert pipeline._read_queue(q) == [("table1", "hopper-medium", ["a"])]
+        assert pipeline._read_queue(q) == [("table1", "hopper-medium", ["td3_bc"])]
     assert said == ["line 'no_such_grid halfcheetah-expert' skipped: grid 'no_such_grid' is unknown to the code this "
                     "queue runs (a queue file newer than the process: start the queue again to run it)"]
 
 
 def test_the_file_is_read_again_after_every_sweep(pipeline, monkeypatch, tmp_path):
     q = tmp_path / "queue.txt"
-    q.write_text("table1 hopper-medium a\n")
+    q.write_text("table1 hopper-medium td3_bc\n")
     made = {"hopper-medium": True, "hopper-random": True}
     left = {("table1", "hopper-medium"): 3, ("rho_sweep", "hopper-random"): 9}
 
     def train(grid, d):
         if grid == "table1":  # edited while the first sweep ran
-            q.write_text("rho_sweep hopper-random\ntable1 hopper-medium a\n")
+            q.write_text("rho_sweep hopper-random\ntable1 hopper-medium td3_bc\n")
         return 0
 
     calls, _ = fake_study(pipeline, monkeypatch, made, left, train=train)
@@ -433,7 +424,7 @@ def test_the_file_is_read_again_after_every_sweep(pipeline, monkeypatch, tmp_pat
 def test_with_a_deadline_every_sweep_gets_until_and_the_queue_stops_once_it_has_passed(pipeline, monkeypatch,
                                                                                        tmp_path):
     q = tmp_path / "queue.txt"
-    q.write_text("table1 hopper-medium a\nablation hopper-medium\nrho_sweep hopper-medium\n")
+    q.write_text("table1 hopper-medium td3_bc\nablation hopper-medium\nrho_sweep hopper-medium\n")
     made = {"hopper-medium": True}
     left = {("table1", "hopper-medium"): 3, ("ablation", "hopper-medium"): 2, ("rho_sweep", "hopper-medium"): 9}
     clock = [1_000_000.0]
@@ -574,7 +565,7 @@ def test_mkl_intel_path_that_cannot_be_built_or_fails_its_check_is_not_used(real
 
 def test_the_queue_preloads_mkl_intel_path_into_its_sweeps(pipeline, monkeypatch, tmp_path):
     q = tmp_path / "queue.txt"
-    q.write_text("table1 hopper-medium a\n")
+    q.write_text("table1 hopper-medium td3_bc\n")
     fake_study(pipeline, monkeypatch, {"hopper-medium": True}, {("table1", "hopper-medium"): 3})
     envs = []
     monkeypatch.setattr(pipeline.subprocess, "call", lambda cmd, **kw: envs.append(kw["env"]) or 0)
