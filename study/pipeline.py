@@ -392,16 +392,17 @@ _SKIPPED_LINES: set[str] = set()
 
 def _unreadable(grid: str, algos: list[str]) -> str | None:
     """Why this process's code cannot run a queue line of ``grid`` and ``algos``, or None: a grid it does not
-    know, or an algorithm not in the grid's runs (``sweep.run_algos``)."""
+    know, or an algorithm not in the grid's runs (``sweep.check_algos``, as ``sweep.expand`` refuses it)."""
     from znsac import sweep
+    from znsac.errors import ConfigError
 
     if grid not in sweep.GRIDS:
         return (f"grid {grid!r} is unknown to the code this queue runs (a queue file newer than the process: start "
                 "the queue again to run it)")
-    named = sweep.run_algos(sweep.GRIDS[grid])
-    unknown = [a for a in algos if a not in named]
-    if unknown:
-        return f"algos: {', '.join(unknown)} not in grid {grid} ({', '.join(named)})"
+    try:
+        sweep.check_algos(sweep.GRIDS[grid], algos)
+    except ConfigError as e:
+        return str(e)
     return None
 
 

@@ -280,6 +280,14 @@ def run_algos(grid: Grid) -> tuple[str, ...]:
     return tuple(dict.fromkeys(_run_algo(a, q) for a in grid.algos for q in grid.q_normalizations))
 
 
+def check_algos(grid: Grid, algos: Sequence[str]) -> None:
+    """Refuse (``ConfigError``, naming the grid's own) any of ``algos`` that is not in ``run_algos(grid)``."""
+    named = run_algos(grid)
+    unknown = [a for a in algos if a not in named]
+    if unknown:
+        raise ConfigError(f"algos: {', '.join(unknown)} not in grid {grid.name} ({', '.join(named)})")
+
+
 def expand(grid: str | Grid, budget: str | Budget, results: str | os.PathLike, *,
            datasets: str | Sequence[str] | None = None, algos: str | Sequence[str] | None = None,
            seeds: str | Sequence[int] | None = None, data_dir: str | os.PathLike | None = None,
@@ -316,11 +324,8 @@ def expand(grid: str | Grid, budget: str | Budget, results: str | os.PathLike, *
         raise ConfigError(f"overrides: {', '.join(clash)} are the grid's own axes; narrow the grid instead "
                           f"(--datasets, --algos, --seeds)")
     chosen_algos = _split_list(algos)
-    named = run_algos(g)
     if chosen_algos is not None:
-        unknown = [a for a in chosen_algos if a not in named]
-        if unknown:
-            raise ConfigError(f"algos: {', '.join(unknown)} not in grid {g.name} ({', '.join(named)})")
+        check_algos(g, chosen_algos)
     dataset_list = _narrow_datasets(g, _split_list(datasets))
     if seeds is None:
         seed_list = b.seeds
