@@ -459,6 +459,24 @@ def test_study_progress_counts_finished_and_shared_runs(tmp_path):
 
 
 
+def test_study_progress_says_which_hours_left_need_the_native_datasets(tmp_path, monkeypatch):
+    # an entry without the field was made native (before it existed); a random or medium-replay dataset takes
+    # no forward pass, whatever its entry says; a dataset the manifest lacks would be made portable
+    manifest = tmp_path / "manifest.json"
+    manifest.write_text(json.dumps({"datasets": {
+        "znsac-hopper-medium-v5": {}, "znsac-walker2d-medium-expert-v5": {"arithmetic": "portable"},
+        "znsac-halfcheetah-medium-replay-v5": {}}}))
+    monkeypatch.setattr(book, "MANIFEST", manifest)
+    p = book.study_progress(tmp_path / "results")
+    assert p["grid"].tolist()[:3] == ["table1", "table1", "ablation"] and p["grid"].tolist()[5] == "rho_expert"
+    left, native = p["CPU-hours left (estimate)"].tolist(), p["of them on native datasets"].tolist()
+    # Table 1's and the baselines' 20 datasets have the same runs each
+    assert native[0] == pytest.approx(left[0] / 20) and native[1] == pytest.approx(left[1] / 20)
+    # the ablation runs the same 12 runs on each of its three datasets, of which only hopper-medium is native
+    assert native[2] == pytest.approx(left[2] / 3) and native[2] > 0
+    assert native[5] == 0 < left[5]  # halfcheetah-expert: not in this manifest, made portable
+
+
 def test_fixed_temperature_runs_stay_out_of_the_study_unless_asked_for(tmp_path):
     auto = fake_run(tmp_path / "table1", "znsac_bc", "hopper-medium", 0, 1000, [10.0, 10.0])
     fixed = fake_run(tmp_path / "alpha_fixed", "znsac_bc", "hopper-medium", 0, 1000, [30.0, 30.0])

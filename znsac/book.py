@@ -1020,15 +1020,18 @@ def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str
     them; not on another draw: ``_read_as_finished``), how many of those are bf16, how many
     datasets have all their runs, and the CPU-hours the
     runs left would take at the measured speeds (``sweep.core_s_per_step``; at bf16's where the grid
-    has a bf16 twin and the algorithm passed, as ``study/queue.txt`` then runs them). Counts files
-    only: nothing is trained."""
+    has a bf16 twin and the algorithm passed, as ``study/queue.txt`` then runs them), and how many of
+    those hours are on datasets sampled in the native arithmetic (``generate.dataset_arithmetic``): only a
+    CPU that re-makes those datasets can train them (the data chapter). Counts files only: nothing is
+    trained."""
     from znsac import sweep
-    from znsac.generate import manifest_datasets
+    from znsac.generate import dataset_arithmetic, manifest_datasets, name_is_sampled
 
     root = repo_path(results_dir)
     rates = sweep.measured_rates(root) if root.exists() else {}
     passed = bf16_passed(root) if root.exists() else set()
     entries = manifest_datasets(MANIFEST)
+    native: dict[str, bool] = {}  # dataset -> sampled in the native arithmetic
     rows = []
     for part, grid, algos in STUDY_PARTS:
         runs = sweep.expand(grid, budget, root, algos=algos)
@@ -1043,14 +1046,21 @@ def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str
             finished |= made
             in_bf16 = len(made)
         per_ds: dict[str, list[bool]] = {}
+        left_s = {"all": 0.0, "native": 0.0}
         for r in runs:
             per_ds.setdefault(r.dataset, []).append(r.name in finished)
+            if r.name not in finished:
+                cost = sweep.core_s_per_step(twins.get(r.name, r).config, rates)[0] * r.config.steps
+                if r.dataset not in native:
+                    native[r.dataset] = (name_is_sampled(r.dataset)
+                                         and dataset_arithmetic(r.dataset, MANIFEST) == "native")
+                left_s["all"] += cost
+                left_s["native"] += cost if native[r.dataset] else 0.0
         rows.append({"part": part, "grid": grid, "runs": len(runs), "finished": len(finished),
                      "of them bf16": in_bf16,
                      "datasets complete": f"{sum(all(v) for v in per_ds.values())} of {len(per_ds)}",
-                     "CPU-hours left (estimate)": sum(sweep.core_s_per_step(twins.get(r.name, r).config, rates)[0]
-                                                      * r.config.steps for r in runs if r.name not in finished)
-                     / 3600})
+                     "CPU-hours left (estimate)": left_s["all"] / 3600,
+                     "of them on native datasets": left_s["native"] / 3600})
     return pd.DataFrame(rows)
 
 
