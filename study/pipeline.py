@@ -42,7 +42,9 @@ at 122 ms per step there against 60 ms beside one other process, and the data jo
 --algos ALGOS --workers 1 --results data/results``, run for those of its datasets that are made already
 (so that no sweep makes a dataset the data job is making). After each sweep the file is read again and the
 first line with runs left goes next: a line whose datasets appear later (the data job made them) takes its
-place in the order, and the file may be edited while the queue runs. When every line with runs left waits
+place in the order, and the file may be edited while the queue runs. On a machine that re-makes the datasets
+sampled in the native arithmetic (an AVX-512 Xeon), every line's part on those comes first (``_native_first``):
+no other machine can train it. When every line with runs left waits
 for a dataset, the queue polls every ``POLL_S`` seconds; it ends when no line has runs left. A sweep that
 ends with runs of its line still unfinished (a failed run) is not tried again by the same queue process.
 With ``ZNSAC_UNTIL`` set (``+170m`` or an ISO time, UTC: ``znsac.sweep.parse_until``, read once at the
@@ -424,7 +426,33 @@ def _read_queue(path: Path) -> list[tuple[str, str, list[str]]]:
                     say(f"line '{line}' skipped: {reason}")
                 continue
             lines.append((grid, datasets, algos))
-    return lines
+    return _native_first(lines)
+
+
+def _native_first(lines: list[tuple[str, str, list[str]]]) -> list[tuple[str, str, list[str]]]:
+    """``lines`` as they are, or, on a machine that re-makes the datasets sampled in the native arithmetic (a
+    reproduction record of one on a machine like this: ``generate.reproduced_here``, written by the data job's
+    first such dataset if not committed before), each line's part on those datasets first (in the file's order),
+    then the other lines and the rest of each: a line wholly on them moves to the front. Only such a machine can
+    train those runs (``generate.sampled_natively``; the book's study progress counts their hours) and any machine
+    the rest, so the scarce machine does the work that waits for it."""
+    from znsac import generate
+
+    if not any(generate.sampled_natively(r["dataset"]) for r in generate.reproduced_here()):
+        return lines
+    native: dict[str, bool] = {}
+    front, rest = [], []
+    for grid, patterns, algos in lines:
+        names = _named(grid, patterns)
+        for n in names:
+            if n not in native:
+                native[n] = generate.sampled_natively(n)
+        mine = [n for n in names if native[n]]
+        if mine:
+            front.append((grid, ",".join(mine), algos))
+        if len(mine) < len(names):
+            rest.append((grid, patterns, algos))
+    return front + rest
 
 
 def grid_here(grid: str, native_bf16: bool) -> str | None:

@@ -409,7 +409,8 @@ class TestMakeDataset:
         assert gen.verify("hopper-random", manifest=manifest, progress=False)["ok"]
         (rec,) = gen.reproductions(manifest)
         assert rec["arrays_reproduced"] and rec["file_sha256"] is None and rec["file_reproduced"] is None
-        assert gen.refused_here(manifest) == []
+        reproduced = [rec["path"]]
+        assert gen.refused_here(manifest) == [] and [r["path"] for r in gen.reproduced_here(manifest)] == reproduced
         # refusals: on this machine (returned), on another CPU, in another environment, against an old hash
         entry = gen.manifest_datasets(manifest)["znsac-hopper-random-v5"]
         meta = {"array_hash": "b" * 64}
@@ -420,6 +421,7 @@ class TestMakeDataset:
             gen.write_reproduction(rec, manifest)
         (refused,) = gen.refused_here(manifest)
         assert {k: refused[k] for k in here} == here
+        assert [r["path"] for r in gen.reproduced_here(manifest)] == reproduced  # the refusals are not among them
         bad = gen.reproductions_dir(manifest) / "znsac-hopper-random-v5" / "x.json"
         bad.write_text("{}")
         with pytest.raises(DataError, match=r"x.json: not a reproduction record \(KeyError"):
@@ -620,11 +622,13 @@ def test_a_dataset_keeps_its_entrys_arithmetic_and_another_one_replaces_the_entr
     kw = dict(out_dir=tmp_path, size=SIZE, seed=0, progress=False, behaviour_dir=behaviour["dir"], n_envs=3,
               manifest=manifest)
     assert gen.dataset_arithmetic("hopper-expert", manifest) == "portable"  # new: portable
+    assert not gen.sampled_natively("hopper-expert", manifest)
     gen.make_dataset("hopper-expert", arithmetic="native", **kw)
     entry = gen.manifest_datasets(manifest)["znsac-hopper-expert-v5"]
     native_file = load_d4rl(tmp_path / entry["file"])
     assert "arithmetic" not in entry and "arithmetic" not in native_file.metadata  # as before the field existed
     assert gen.dataset_arithmetic("znsac-hopper-expert-v5", manifest) == "native"
+    assert gen.sampled_natively("znsac-hopper-expert-v5", manifest) and gen.sampled_natively("hopper-expert", manifest)
     gen.make_dataset("hopper-expert", **kw)  # the entry's: native again, the same dataset (not refused)
     assert gen.manifest_datasets(manifest)["znsac-hopper-expert-v5"]["array_hash"] == entry["array_hash"]
     gen.make_dataset("hopper-expert", arithmetic="portable", **kw)  # another recipe: it replaces the entry
@@ -633,6 +637,9 @@ def test_a_dataset_keeps_its_entrys_arithmetic_and_another_one_replaces_the_entr
     assert gen.verify("hopper-expert", manifest, behaviour["dir"], progress=False)["ok"]  # in the entry's arithmetic
     gen.make_dataset("hopper-random", arithmetic="portable", **kw)  # no forward pass: nothing to record
     assert "arithmetic" not in gen.manifest_datasets(manifest)["znsac-hopper-random-v5"]
+    # an entry without the field reads native, but a random dataset takes no forward pass
+    assert gen.dataset_arithmetic("hopper-random", manifest) == "native" and not gen.sampled_natively("hopper-random", manifest)
+    assert not gen.sampled_natively("hopper-expert", manifest)  # portable now
     with pytest.raises(ConfigError, match="arithmetic: must be one of native, portable, got 'exact'"):
         gen.make_dataset("hopper-expert", arithmetic="exact", **kw)
     assert gen.manifest_datasets(manifest)["znsac-hopper-expert-v5"] == portable  # nothing lost

@@ -20,6 +20,7 @@ def pipeline(monkeypatch):
     monkeypatch.setattr(train, "native_bf16", lambda device="cpu", cpuinfo=None: True)  # whatever this CPU is
     monkeypatch.setattr(mod, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: None)  # nothing built or preloaded
     monkeypatch.setattr(generate, "refused_here", lambda manifest=None: [])  # whatever this CPU refused before
+    monkeypatch.setattr(generate, "reproduced_here", lambda manifest=None: [])  # and re-made: the file's order
     return mod
 
 
@@ -494,6 +495,31 @@ def test_data_trains_only_tasks_without_committed_policies_and_unpacks_a_pack_fi
     assert calls == [("make", "hopper", ("random",)),
                      ("unpack", "ant-s0", "ant-s0"), ("train", "ant"), ("select", "ant"), ("make", "ant", ("random",)),
                      ("train", "walker2d"), ("select", "walker2d"), ("make", "walker2d", ("random",))]
+
+
+def test_on_a_machine_that_re_makes_the_native_datasets_their_part_of_each_line_comes_first(pipeline, monkeypatch,
+                                                                                             tmp_path):
+    """Only such a machine trains on them (the AMD EPYCs of sessions 10-20 did not), any machine on the rest."""
+    native = {"hopper-medium", "hopper-expert", "walker2d-medium-expert"}
+    monkeypatch.setattr(generate, "sampled_natively",
+                        lambda name, manifest=None: name.removeprefix("znsac-").removesuffix("-v5") in native)
+    q = tmp_path / "queue.txt"
+    q.write_text("table1 halfcheetah-medium td3_bc\ntable1 hopper-* td3_bc,sac_bc\n"
+                 "rho_sweep hopper-medium,halfcheetah-medium-replay sac_bc\nablation walker2d-medium-expert td3_bc\n")
+    as_written = [("table1", "halfcheetah-medium", ["td3_bc"]), ("table1", "hopper-*", ["td3_bc", "sac_bc"]),
+                  ("rho_sweep", "hopper-medium,halfcheetah-medium-replay", ["sac_bc"]),
+                  ("ablation", "walker2d-medium-expert", ["td3_bc"])]
+    assert pipeline._read_queue(q) == as_written  # no record: this machine may not re-make them
+    for dataset in ("znsac-hopper-random-v5", "znsac-halfcheetah-medium-v5"):  # re-made, but not native ones
+        monkeypatch.setattr(generate, "reproduced_here", lambda manifest=None, d=dataset: [{"dataset": d}])
+        assert pipeline._read_queue(q) == as_written
+    monkeypatch.setattr(generate, "reproduced_here", lambda manifest=None: [{"dataset": "znsac-walker2d-medium-expert-v5"}])
+    assert pipeline._read_queue(q) == [
+        ("table1", "hopper-medium,hopper-expert", ["td3_bc", "sac_bc"]),  # in the grid's order
+        ("rho_sweep", "hopper-medium", ["sac_bc"]),
+        ("ablation", "walker2d-medium-expert", ["td3_bc"]),  # wholly native: moved, not repeated
+        ("table1", "halfcheetah-medium", ["td3_bc"]), ("table1", "hopper-*", ["td3_bc", "sac_bc"]),
+        ("rho_sweep", "hopper-medium,halfcheetah-medium-replay", ["sac_bc"])]
 
 
 def test_the_committed_queue_names_only_real_grids_datasets_and_algorithms(pipeline):

@@ -1021,11 +1021,11 @@ def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str
     datasets have all their runs, and the CPU-hours the
     runs left would take at the measured speeds (``sweep.core_s_per_step``; at bf16's where the grid
     has a bf16 twin and the algorithm passed, as ``study/queue.txt`` then runs them), and how many of
-    those hours are on datasets sampled in the native arithmetic (``generate.dataset_arithmetic``): only a
+    those hours are on datasets sampled in the native arithmetic (``generate.sampled_natively``): only a
     CPU that re-makes those datasets can train them (the data chapter). Counts files only: nothing is
     trained."""
     from znsac import sweep
-    from znsac.generate import dataset_arithmetic, manifest_datasets, name_is_sampled
+    from znsac.generate import manifest_datasets, sampled_natively
 
     root = repo_path(results_dir)
     rates = sweep.measured_rates(root) if root.exists() else {}
@@ -1052,8 +1052,7 @@ def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str
             if r.name not in finished:
                 cost = sweep.core_s_per_step(twins.get(r.name, r).config, rates)[0] * r.config.steps
                 if r.dataset not in native:
-                    native[r.dataset] = (name_is_sampled(r.dataset)
-                                         and dataset_arithmetic(r.dataset, MANIFEST) == "native")
+                    native[r.dataset] = sampled_natively(r.dataset, MANIFEST)
                 left_s["all"] += cost
                 left_s["native"] += cost if native[r.dataset] else 0.0
         rows.append({"part": part, "grid": grid, "runs": len(runs), "finished": len(finished),

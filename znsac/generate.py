@@ -1675,17 +1675,37 @@ def arithmetic_environment() -> dict[str, str]:
     return {k: os.environ[k] for k in ARITHMETIC_ENV_KEYS if os.environ.get(k)}
 
 
-def refused_here(manifest: str | os.PathLike = DEFAULT_MANIFEST) -> list[dict[str, Any]]:
-    """The reproduction records (``reproductions``) of re-makings that did not reproduce their dataset's arrays
-    on a machine like this one: the same ``train.cpu_description`` and ``arithmetic_environment``, and a manifest
-    entry that still holds the hash they were compared with (a dataset re-made in another recipe since is
-    another question). What a fresh machine need not try again: re-making a sampled dataset takes minutes."""
+def _records_here(manifest: str | os.PathLike, reproduced: bool) -> list[dict[str, Any]]:
+    """The reproduction records (``reproductions``) whose re-making reproduced its dataset's arrays or (not
+    ``reproduced``) did not, on a machine like this one: the same ``train.cpu_description`` and
+    ``arithmetic_environment``, and a manifest entry that still holds the hash they were compared with (a dataset
+    re-made in another recipe since is another question)."""
     from znsac.train import cpu_description
 
     cpu, env, entries = cpu_description(), arithmetic_environment(), manifest_datasets(manifest)
     return [r for r in reproductions(manifest)
-            if not r["arrays_reproduced"] and r.get("cpu") == cpu and r.get("environment", {}) == env
+            if bool(r["arrays_reproduced"]) == reproduced and r.get("cpu") == cpu and r.get("environment", {}) == env
             and entries.get(r["dataset"], {}).get("array_hash") == r.get("manifest_array_hash")]
+
+
+def refused_here(manifest: str | os.PathLike = DEFAULT_MANIFEST) -> list[dict[str, Any]]:
+    """The records of re-makings on a machine like this one that did not reproduce their dataset's arrays
+    (``_records_here``). What a fresh machine need not try again: re-making a sampled dataset takes minutes."""
+    return _records_here(manifest, reproduced=False)
+
+
+def reproduced_here(manifest: str | os.PathLike = DEFAULT_MANIFEST) -> list[dict[str, Any]]:
+    """The records of re-makings on a machine like this one that reproduced their dataset's arrays
+    (``_records_here``): where one is of a dataset ``sampled_natively``, this machine trains on those, which
+    not every CPU re-makes (the AMD EPYCs of sessions 10-20 re-made none)."""
+    return _records_here(manifest, reproduced=True)
+
+
+def sampled_natively(name: str, manifest: str | os.PathLike | None = DEFAULT_MANIFEST) -> bool:
+    """Whether dataset ``name`` (``hopper-medium``, ``znsac-hopper-medium-v5``) is of a kind sampled from a policy
+    (``SAMPLED_KINDS``) in the native arithmetic (``dataset_arithmetic``): only a CPU that re-makes the committed
+    arrays trains on it (``_other_draw_refusal``)."""
+    return name_is_sampled(name) and dataset_arithmetic(name, manifest) == "native"
 
 
 def write_reproduction(record: Mapping[str, Any], manifest: str | os.PathLike) -> Path:
