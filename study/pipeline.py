@@ -60,6 +60,7 @@ the preload. The data job never preloads it.
 from __future__ import annotations
 
 import fnmatch
+import functools
 import os
 import shutil
 import subprocess
@@ -440,14 +441,11 @@ def _native_first(lines: list[tuple[str, str, list[str]]]) -> list[tuple[str, st
 
     if not any(generate.sampled_natively(r["dataset"]) for r in generate.reproduced_here()):
         return lines
-    native: dict[str, bool] = {}
+    native = functools.cache(generate.sampled_natively)  # each call reads the manifest
     front, rest = [], []
     for grid, patterns, algos in lines:
         names = _named(grid, patterns)
-        for n in names:
-            if n not in native:
-                native[n] = generate.sampled_natively(n)
-        mine = [n for n in names if native[n]]
+        mine = [n for n in names if native(n)]
         if mine:
             front.append((grid, ",".join(mine), algos))
         if len(mine) < len(names):

@@ -20,6 +20,7 @@ Relative paths are relative to the repository root, whatever the notebook's work
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import html
 import json
@@ -1031,7 +1032,7 @@ def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str
     rates = sweep.measured_rates(root) if root.exists() else {}
     passed = bf16_passed(root) if root.exists() else set()
     entries = manifest_datasets(MANIFEST)
-    native: dict[str, bool] = {}  # dataset -> sampled in the native arithmetic
+    native = functools.cache(lambda dataset: sampled_natively(dataset, MANIFEST))
     rows = []
     for part, grid, algos in STUDY_PARTS:
         runs = sweep.expand(grid, budget, root, algos=algos)
@@ -1046,20 +1047,15 @@ def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str
             finished |= made
             in_bf16 = len(made)
         per_ds: dict[str, list[bool]] = {}
-        left_s = {"all": 0.0, "native": 0.0}
         for r in runs:
             per_ds.setdefault(r.dataset, []).append(r.name in finished)
-            if r.name not in finished:
-                cost = sweep.core_s_per_step(twins.get(r.name, r).config, rates)[0] * r.config.steps
-                if r.dataset not in native:
-                    native[r.dataset] = sampled_natively(r.dataset, MANIFEST)
-                left_s["all"] += cost
-                left_s["native"] += cost if native[r.dataset] else 0.0
+        left_s = [(r.dataset, sweep.core_s_per_step(twins.get(r.name, r).config, rates)[0] * r.config.steps)
+                  for r in runs if r.name not in finished]
         rows.append({"part": part, "grid": grid, "runs": len(runs), "finished": len(finished),
                      "of them bf16": in_bf16,
                      "datasets complete": f"{sum(all(v) for v in per_ds.values())} of {len(per_ds)}",
-                     "CPU-hours left (estimate)": left_s["all"] / 3600,
-                     "of them on native datasets": left_s["native"] / 3600})
+                     "CPU-hours left (estimate)": sum(s for _, s in left_s) / 3600,
+                     "of them on native datasets": sum(s for d, s in left_s if native(d)) / 3600})
     return pd.DataFrame(rows)
 
 
