@@ -364,6 +364,34 @@ def test_compute_table(tmp_path):
         "? (AMD EPYC, MKL's Intel kernels (part of the run))", "? (AMD EPYC, MKL's Intel kernels)"]
 
 
+
+def test_stacking_table_sets_a_stack_per_run_against_single_runs_of_its_machine(tmp_path):
+    def run(seed, wall_s, stacked, algo="td3_bc"):
+        r = fake_run(tmp_path, algo, "hopper-medium", seed, 1000, [1.0])
+        results.atomic_write_json(r / results.DONE_FILE, {"status": "done", "steps": 1000, "wall_s": wall_s,
+                                                          "stacked_runs": stacked})
+
+    run(0, 4.0, 1)                  # a single run: 4 s per 1k steps
+    run(1, 9.0, 3)                  # one of a stack of 3 in 9 s: 3 s per run
+    run(2, 9.0, 3)
+    run(3, 5.0, 1, algo="sac_bc")   # SAC-BC has no stack: no row
+    recs = book.all_records(tmp_path)[1]
+    by_stack = book.compute_table(recs, by_stack=True)
+    assert sorted(zip(by_stack["algorithm"], by_stack["runs per process"], by_stack["runs"])) == [
+        ("SAC-BC", 1, 1), ("TD3-BC", 1, 1), ("TD3-BC", 3, 2)]
+    assert "runs per process" not in book.compute_table(recs)  # pooled as before
+    t = book.stacking_table(recs)
+    assert t["algorithm"].tolist() == ["TD3-BC", "TD3-BC"] and t["runs per process"].tolist() == [1, 3]
+    assert t["s per 1k steps"].tolist() == [pytest.approx(4.0), pytest.approx(3.0)]
+    assert t["cost per run against a single run"].tolist() == [pytest.approx(1.0), pytest.approx(0.75)]
+    # a stack on another machine is not set against this machine's single run
+    from znsac import sweep
+
+    for r in recs:
+        if r.done["stacked_runs"] == 3:
+            sweep._append_attempt(r.path, {"event": "end", "status": "done", "cpu": "Xeon @ 2.80GHz"})
+    assert book.stacking_table(book.all_records(tmp_path)[1]).empty
+
 def test_manifest_tables(tmp_path):
     assert book.manifest_tables(tmp_path / "missing.json") is None
     m = {"datasets": {"znsac-hopper-random-v5": {"samples": 10, "episodes": 2, "return_mean": 18.0, "return_std": 1.0,

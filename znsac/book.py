@@ -1122,12 +1122,13 @@ def run_cpu(rec: results.RunRecord) -> str:
     return cpu
 
 
-def compute_table(records: Sequence[results.RunRecord]) -> pd.DataFrame:
+def compute_table(records: Sequence[results.RunRecord], by_stack: bool = False) -> pd.DataFrame:
     """What the runs cost, per algorithm, precision and machine: runs, gradient steps, process time
     (training with its evaluations, as each run's ``done.json`` records it, divided by the number of
     runs that shared its process, ``stacked_runs``) and seconds per 1,000 steps, and the device with
     its CPU model (``run_cpu``): the study's CPUs differ in speed, so rates of different machines are
-    not pooled."""
+    not pooled. With ``by_stack``, the rows are also split by ``stacked_runs`` (a column "runs per
+    process"): what stacking saves per run on each machine (``stacking_table``)."""
     rows = []
     for r in records:
         done = r.done or {}
@@ -1135,18 +1136,42 @@ def compute_table(records: Sequence[results.RunRecord]) -> pd.DataFrame:
         rows.append({"algo": r.config["algo"], "precision": run_precision(r),
                      "steps": int(done.get("steps", r.config["steps"])),
                      "wall_s": float(done.get("wall_s", float("nan"))) / share,
-                     "device": f"{r.meta.get('device', '?')} ({run_cpu(r)})"})
+                     "device": f"{r.meta.get('device', '?')} ({run_cpu(r)})", "runs per process": share})
     df = pd.DataFrame(rows)
+    keys = ["algo", "precision", "device"] + (["runs per process"] if by_stack else [])
     columns = ["algorithm", "precision", "runs", "steps", "wall-clock hours", "s per 1k steps", "device"]
+    columns = columns + (["runs per process"] if by_stack else [])
     if df.empty:
         return pd.DataFrame(columns=columns)
-    out = (df.groupby(["algo", "precision", "device"]).agg(runs=("steps", "size"), steps=("steps", "sum"),
-                                                           wall_s=("wall_s", "sum"))
+    out = (df.groupby(keys).agg(runs=("steps", "size"), steps=("steps", "sum"), wall_s=("wall_s", "sum"))
            .reset_index())
     out["s per 1k steps"] = 1000 * out["wall_s"] / out["steps"]
     out["wall-clock hours"] = out["wall_s"] / 3600
     out["algorithm"] = out["algo"].map(lambda a: ALGO_LABELS.get(a, a))
     return out[columns]
+
+
+def stacking_table(records: Sequence[results.RunRecord]) -> pd.DataFrame:
+    """What a stack of runs in one process (``--seeds``: one stacked agent) costs per run against a single run
+    of the same algorithm and precision on the same machine: ``compute_table(by_stack=True)``'s rows of each
+    (algorithm, precision, device) that has single runs and stacked ones, with "cost per run against a single
+    run" (its seconds per 1k steps over the single runs'). The queue's deadline cuts a stack that would end
+    too late to the seeds that fit (``znsac sweep --until``); this says what that costs per run. The runs of
+    a row trained at other times, some beside another job on the second core, so a ratio is a measurement
+    of the study's conditions, not a benchmark (``make bench`` is that)."""
+    t = compute_table(records, by_stack=True)
+    cols = ["algorithm", "precision", "device", "runs per process", "runs", "s per 1k steps",
+            "cost per run against a single run"]
+    parts = []
+    for _, g in t.groupby(["algorithm", "precision", "device"], sort=True):
+        single = g[g["runs per process"] == 1]
+        if len(single) and (g["runs per process"] > 1).any():
+            parts.append(g.assign(**{"cost per run against a single run":
+                                     g["s per 1k steps"] / float(single["s per 1k steps"].iloc[0])}))
+    if not parts:
+        return pd.DataFrame(columns=cols)
+    return pd.concat(parts, ignore_index=True).sort_values(
+        ["algorithm", "precision", "device", "runs per process"], ignore_index=True)[cols]
 
 
 # --------------------------------------------------------------------------- Sphinx: MathJax offline
