@@ -370,13 +370,43 @@ def test_parse_until_reads_iso_times_in_utc_and_times_from_now():
 
 
 def test_runs_that_fit_takes_the_stacks_runs_in_order_with_the_margin():
-    # a stack of K runs takes about the sum of their times alone; 1.2 x that must fit
-    assert sweep.runs_that_fit([100, 100, 100], 361) == 3
-    assert sweep.runs_that_fit([100, 100, 100], 359) == 2
-    assert sweep.runs_that_fit([100, 100, 100], 240) == 2
-    assert sweep.runs_that_fit([100, 100, 100], 119) == 0
-    assert sweep.runs_that_fit([100, 50], 180, margin=1.0) == 2
-    assert sweep.runs_that_fit([], 10) == 0
+    # a stack of K runs takes about the sum of their times at the stack's rate; 1.2 x that must fit
+    same = lambda m: [100] * m  # noqa: E731
+    assert sweep.runs_that_fit(same, 3, 361) == 3
+    assert sweep.runs_that_fit(same, 3, 359) == 2
+    assert sweep.runs_that_fit(same, 3, 240) == 2
+    assert sweep.runs_that_fit(same, 3, 119) == 0
+    assert sweep.runs_that_fit(lambda m: [100, 50][:m], 2, 180, margin=1.0) == 2
+    assert sweep.runs_that_fit(same, 0, 10) == 0
+    # a run alone at 1.5x a stacked one's time: 2 stacked (2 x 70 s) fit in 170 s, 1 alone (105 s) would too,
+    # but in 120 s one alone does not (1.2 x 105 = 126) though one at the stacked rate would (84)
+    alone = lambda m: [105.0] if m == 1 else [70.0] * m  # noqa: E731
+    assert sweep.runs_that_fit(alone, 3, 170) == 2
+    assert sweep.runs_that_fit(alone, 3, 130) == 1
+    assert sweep.runs_that_fit(alone, 3, 120) == 0
+
+
+def test_measured_rates_keep_single_runs_apart_from_stacked_ones(tmp_path):
+    """A run alone costs more per run-step than one of a stack: the deadline's estimate of a single run
+    takes the single runs' rate, a stack's the stacked runs', and either falls back on the pooled one."""
+    runs = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium", algos="sac_bc,td3_bc",
+                        seeds="0-2")
+    rows = {"sac_bc": [(1, 0.030), (3, 0.020), (3, 0.020)], "td3_bc": [(None, 0.010), (2, 0.012), (2, 0.012)]}
+    for algo, lines in rows.items():
+        for run, (size, rate) in zip([r for r in runs if r.config.algo == algo], lines):
+            run.out.mkdir(parents=True)
+            results.atomic_write_json(run.out / results.CONFIG_FILE, {"config": run.config.to_dict()})
+            line = {"event": "end", "status": "done", "steps_trained": 100_000, "core_s_per_step": rate}
+            sweep._append_attempt(run.out, line if size is None else {**line, "group_size": size})
+    rates = sweep.measured_rates(tmp_path)
+    sac, td3 = ([r for r in runs if r.config.algo == a][0].config for a in ("sac_bc", "td3_bc"))
+    assert sweep.core_s_per_step(sac, rates) == (0.020, "measured")  # pooled: the median of all three
+    assert sweep.core_s_per_step(sac, rates, group_size=1) == (0.030, "measured")
+    assert sweep.core_s_per_step(sac, rates, group_size=4) == (0.020, "measured")
+    # td3_bc has no single run with a recorded size (the older line has none): the pooled rate
+    assert sweep.core_s_per_step(td3, rates, group_size=1) == (0.012, "measured")
+    assert sweep.core_s_per_step(td3, rates, group_size=2) == (0.012, "measured")
+    assert sweep.core_s_per_step(td3, {}, group_size=1) == (sweep.DEFAULT_CORE_S_PER_STEP["td3_bc"], "default")
 
 
 def test_until_defers_what_would_end_too_late_and_splits_a_stack_that_does_not_fit(tmp_path, data_dir):

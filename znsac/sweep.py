@@ -407,21 +407,25 @@ def parse_until(text: str, now: float | None = None) -> float:
     raise ConfigError(f"until: expected an ISO time (2026-12-16T16:50, UTC) or +MINUTESm / +HOURSh, got {text!r}")
 
 
-def runs_that_fit(run_seconds: Sequence[float], left_s: float, margin: float = UNTIL_MARGIN) -> int:
-    """How many of a stack's runs, taken in order, finish within ``left_s`` seconds: the largest ``m``
-    with ``margin * sum(run_seconds[:m]) <= left_s`` (a stack of K runs takes about the sum of their
-    times alone: the rates are core-seconds per run-step)."""
-    total, m = 0.0, 0
-    for secs in run_seconds:
-        total += secs
-        if margin * total > left_s:
-            break
-        m += 1
-    return m
+def runs_that_fit(run_seconds: Callable[[int], Sequence[float]], n: int, left_s: float,
+                  margin: float = UNTIL_MARGIN) -> int:
+    """How many of a stack's ``n`` runs, taken in order, finish within ``left_s`` seconds: the largest ``m``
+    with ``margin * sum(run_seconds(m)) <= left_s``, where ``run_seconds(m)`` gives the first ``m`` runs' times
+    in a stack of ``m`` (a stack of K runs takes the sum of their times at the stack's rate, core-seconds per
+    run-step: :func:`core_s_per_step` with ``group_size``, since a single run costs more per step than one of
+    a stack)."""
+    return next((m for m in range(n, 0, -1) if margin * sum(run_seconds(m)) <= left_s), 0)
 
 
-def _rate_key(config: dict) -> tuple:
-    return (config["algo"], config["hidden"], config["depth"], config["batch_size"], config.get("precision", "fp32"))
+def _rate_key(config: dict, group_size: int | None = None) -> tuple:
+    """The key of ``measured_rates``: (algo, hidden, depth, batch size, precision), pooled over stack sizes;
+    with ``group_size``, that key and the attempt's class, ``"single"`` (one run in its process) or
+    ``"stacked"``."""
+    key = (config["algo"], config["hidden"], config["depth"], config["batch_size"], config.get("precision", "fp32"))
+    return key if group_size is None else key + (_STACK_CLASSES[group_size > 1],)
+
+
+_STACK_CLASSES = ("single", "stacked")
 
 
 def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
@@ -429,7 +433,12 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
     """Median core-seconds per run-step of the finished attempts under ``roots``, by (algo, hidden,
     depth, batch size, precision), from the attempt logs' ``end`` lines: the wall-clock time of the
     attempt's process over the run-steps it trained (each process has one core). Attempts of fewer
-    than ``MIN_MEASURED_STEPS`` steps are left out.
+    than ``MIN_MEASURED_STEPS`` steps are left out. An end line that records its ``group_size`` counts a second
+    time under that key with its class appended (``_rate_key``: single or stacked): a SAC-BC or ZNSAC-BC run
+    alone costs 1.3-1.5x a stacked one per run-step (the medians of sessions 10-22: SAC-BC on the AMD EPYC 0.0201
+    s alone against 0.0155 stacked, ZNSAC-BC 0.0206 against 0.0158, SAC-BC on the Xeon 2.80 GHz 0.021 against
+    0.014; TD3-BC about the same either way), and the pooled median, mostly stacks, put the deadline's single
+    runs short (session 22's last one ended 8 minutes after it).
 
     With ``cpu`` (a model name, ``train.cpu_model()``), the rates are this CPU's: a key measured on it
     (an end line's ``cpu``; older lines have none, and count as one CPU) takes the median of those
@@ -463,7 +472,9 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
                 long_enough = rec.get("steps_trained", 0) >= MIN_MEASURED_STEPS
                 if rec.get("event") == "end" and rec.get("status") == "done" and rate and long_enough:
                     mine = rec.get("cpu") if cpu is not None else None  # without ``cpu``, one pool
-                    by_cpu.setdefault(mine, {}).setdefault(_rate_key(config), []).append(float(rate))
+                    keys = [_rate_key(config)] + ([_rate_key(config, rec["group_size"])] if rec.get("group_size") else [])
+                    for key in keys:
+                        by_cpu.setdefault(mine, {}).setdefault(key, []).append(float(rate))
     med = statistics.median
 
     def estimate(c) -> tuple[dict[tuple, float], bool]:
@@ -474,7 +485,7 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
                 for k, v in rates.items():
                     others.setdefault(k, []).extend(v)
         own = {k: med(v) for k, v in by_cpu.get(c, {}).items()}
-        ratios = [own[k] / med(v) for k, v in others.items() if k in own]
+        ratios = [own[k] / med(v) for k, v in others.items() if k in own and k[-1] not in _STACK_CLASSES]
         out = {k: med(v) * med(ratios) for k, v in others.items()} if ratios else {}
         return {**out, **own}, bool(ratios)
 
@@ -489,10 +500,15 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
     return rates
 
 
-def core_s_per_step(config: Config | dict, rates: dict[tuple, float] | None = None) -> tuple[float, str]:
-    """Core-seconds per step of a run like ``config``: measured (``rates``) or the default; and which."""
+def core_s_per_step(config: Config | dict, rates: dict[tuple, float] | None = None,
+                    group_size: int | None = None) -> tuple[float, str]:
+    """Core-seconds per step of a run like ``config``: measured (``rates``) or the default; and which. With
+    ``group_size`` (the runs in its process), the rate measured for its class (single or stacked) where
+    ``rates`` has one, else the pooled one."""
     c = config.to_dict() if isinstance(config, Config) else config
     key = _rate_key(c)
+    if rates and group_size is not None and _rate_key(c, group_size) in rates:
+        return rates[_rate_key(c, group_size)], "measured"
     if rates and key in rates:
         return rates[key], "measured"
     paper_size = c["hidden"] == 256 and c["depth"] == 2
@@ -1152,14 +1168,14 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
             else:
                 rates = fixed_rates
 
-            def run_s(r: RunSpec) -> float:
-                return core_s_per_step(r.config, rates)[0] * max(0, r.config.steps - starts[r.name])
+            def run_s(r: RunSpec, size: int) -> float:  # in a stack of ``size``
+                return core_s_per_step(r.config, rates, size)[0] * max(0, r.config.steps - starts[r.name])
 
-            left = until - time.time()
-            m = runs_that_fit([run_s(r) for r in group.runs], left)
-            if m < len(group.runs):
-                log(f"znsac sweep: {len(group.runs) - m} of a stack of {len(group.runs)} would end after --until "
-                    f"(about {sum(run_s(r) for r in group.runs) / 60:.0f} min for the stack, {max(left, 0) / 60:.0f} "
+            left, n = until - time.time(), len(group.runs)
+            m = runs_that_fit(lambda k: [run_s(r, k) for r in group.runs[:k]], n, left)
+            if m < n:
+                log(f"znsac sweep: {n - m} of a stack of {n} would end after --until "
+                    f"(about {sum(run_s(r, n) for r in group.runs) / 60:.0f} min for the stack, {max(left, 0) / 60:.0f} "
                     f"min left)" + (f"; starting {m}" if m else ""))
             start = Group(group.runs[:m], attempt=group.attempt) if m else None
             rest = Group(group.runs[m:], attempt=group.attempt) if m < len(group.runs) else None
