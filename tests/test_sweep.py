@@ -300,7 +300,7 @@ def test_compute_left_uses_the_measured_speed_of_long_attempts(tmp_path):
         results.atomic_write_json(out / results.DONE_FILE, {"status": "done", "steps": steps})
         sweep._append_attempt(out, {"event": "end", "status": "done", "steps_trained": steps, "core_s_per_step": rate})
     rates = sweep.measured_rates(tmp_path)
-    assert list(rates.values()) == [0.02]  # the 300-step attempt is no measure of speed
+    assert set(rates.values()) == {0.02}  # the 300-step attempt is no measure of speed (pooled, and hopper's)
     assert sweep.core_s_per_step(runs[2].config, rates) == (0.02, "measured")
     assert sweep.core_s_per_step(runs[2].config) == (sweep.DEFAULT_CORE_S_PER_STEP["sac_bc"], "default")
     (st,) = sweep.sweep_status(tmp_path)
@@ -336,7 +336,7 @@ def test_measured_rates_for_one_cpu_take_its_own_and_scale_the_others_by_its_rat
             results.atomic_write_json(run.out / results.CONFIG_FILE, {"config": run.config.to_dict()})
             line = {"event": "end", "status": "done", "steps_trained": 100_000, "core_s_per_step": rate}
             sweep._append_attempt(run.out, line if cpu is None else {**line, "cpu": cpu})
-    by_algo = lambda rates: {k[0]: v for k, v in rates.items()}  # noqa: E731
+    by_algo = lambda rates: {k[0]: v for k, v in rates.items() if k[-2:] == (None, None)}  # noqa: E731
     assert by_algo(sweep.measured_rates(tmp_path)) == pytest.approx({"sac_bc": 0.015, "td3_bc": 0.010, "bcq": 0.070})
     assert by_algo(sweep.measured_rates(tmp_path, cpu="slow")) == pytest.approx(
         {"sac_bc": 0.020, "td3_bc": 0.020, "bcq": 0.070})  # td3_bc's 0.010 elsewhere, times 2
@@ -407,6 +407,44 @@ def test_measured_rates_keep_single_runs_apart_from_stacked_ones(tmp_path):
     assert sweep.core_s_per_step(td3, rates, group_size=1) == (0.012, "measured")
     assert sweep.core_s_per_step(td3, rates, group_size=2) == (0.012, "measured")
     assert sweep.core_s_per_step(td3, {}, group_size=1) == (sweep.DEFAULT_CORE_S_PER_STEP["td3_bc"], "default")
+
+
+def test_measured_rates_keep_each_task_apart(tmp_path):
+    """An ant run costs about twice a hopper one per step (its evaluation episodes): a task's runs are
+    estimated at that task's rate where it has one, the most specific measured key first."""
+    runs = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium,ant-medium,walker2d-medium",
+                        algos="td3_bc", seeds="0-1")
+    lines = {"hopper-medium": [(3, 0.008), (3, 0.008)], "ant-medium": [(3, 0.016), (1, 0.020)]}
+    for run in runs:
+        for i, (size, rate) in enumerate(lines.get(run.config.dataset, [])):
+            if i == run.config.seed:
+                run.out.mkdir(parents=True)
+                results.atomic_write_json(run.out / results.CONFIG_FILE, {"config": run.config.to_dict()})
+                sweep._append_attempt(run.out, {"event": "end", "status": "done", "steps_trained": 100_000,
+                                                "core_s_per_step": rate, "group_size": size})
+    rates = sweep.measured_rates(tmp_path)
+    hopper, ant, walker = ([r for r in runs if r.config.dataset == d][0].config
+                           for d in ("hopper-medium", "ant-medium", "walker2d-medium"))
+    assert sweep.core_s_per_step(ant, rates, group_size=3)[0] == pytest.approx(0.016)
+    assert sweep.core_s_per_step(ant, rates, group_size=1)[0] == pytest.approx(0.020)
+    assert sweep.core_s_per_step(ant, rates)[0] == pytest.approx(0.018)  # ant's two, pooled over the classes
+    assert sweep.core_s_per_step(hopper, rates, group_size=1)[0] == pytest.approx(0.008)  # hopper's, no single
+    # walker2d has no run: its class over the tasks (stacked: 0.008, 0.008, 0.016), else the pooled median
+    assert sweep.core_s_per_step(walker, rates, group_size=2)[0] == pytest.approx(0.008)
+    assert sweep.core_s_per_step(walker, rates, group_size=1)[0] == pytest.approx(0.020)
+    assert sweep.core_s_per_step(walker, rates)[0] == pytest.approx(0.012)
+    # an algorithm with no ant run: its own rate times ant's factor, the median over the algorithms measured
+    # there of their ant rate over their pooled one (td3_bc's only: 0.018 / 0.012 = 1.5)
+    (sac,) = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium", algos="sac_bc", seeds="0")
+    sac.out.mkdir(parents=True)
+    results.atomic_write_json(sac.out / results.CONFIG_FILE, {"config": sac.config.to_dict()})
+    sweep._append_attempt(sac.out, {"event": "end", "status": "done", "steps_trained": 100_000,
+                                    "core_s_per_step": 0.010, "group_size": 3})
+    rates = sweep.measured_rates(tmp_path)
+    sac_ant = sac.config.replace(dataset="ant-medium")
+    assert sweep.core_s_per_step(sac_ant, rates, group_size=3)[0] == pytest.approx(0.015)
+    assert sweep.core_s_per_step(sac_ant, rates)[0] == pytest.approx(0.015)
+    assert sweep.core_s_per_step(sac.config, rates)[0] == pytest.approx(0.010)  # measured on hopper: its own
 
 
 def test_until_defers_what_would_end_too_late_and_splits_a_stack_that_does_not_fit(tmp_path, data_dir):

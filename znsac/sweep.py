@@ -417,15 +417,34 @@ def runs_that_fit(run_seconds: Callable[[int], Sequence[float]], n: int, left_s:
     return next((m for m in range(n, 0, -1) if margin * sum(run_seconds(m)) <= left_s), 0)
 
 
-def _rate_key(config: dict, group_size: int | None = None) -> tuple:
-    """The key of ``measured_rates``: (algo, hidden, depth, batch size, precision), pooled over stack sizes;
-    with ``group_size``, that key and the attempt's class, ``"single"`` (one run in its process) or
-    ``"stacked"``."""
-    key = (config["algo"], config["hidden"], config["depth"], config["batch_size"], config.get("precision", "fp32"))
-    return key if group_size is None else key + (_STACK_CLASSES[group_size > 1],)
+def _rate_key(config: dict, group_size: int | None = None, task: str | None = None) -> tuple:
+    """A key of ``measured_rates``: (algo, hidden, depth, batch size, precision, class, task). The class is
+    ``"single"`` (one run in its process) or ``"stacked"`` where ``group_size`` is given, the task (``hopper``,
+    ``ant``, ...) where ``task`` is; ``None`` pools over it. ``_rate_key(config)`` is the pooled key."""
+    return (config["algo"], config["hidden"], config["depth"], config["batch_size"], config.get("precision", "fp32"),
+            None if group_size is None else _STACK_CLASSES[group_size > 1], task)
 
 
 _STACK_CLASSES = ("single", "stacked")
+
+
+def _task_of(config: dict) -> str | None:
+    """The task of ``config``'s dataset (``data.parse_dataset_name``), or ``None`` for a name it does not read."""
+    from znsac.data import parse_dataset_name
+    from znsac.errors import DataError
+
+    try:
+        return parse_dataset_name(config["dataset"]).env
+    except (DataError, KeyError, TypeError):
+        return None
+
+
+def _rate_keys(config: dict, group_size: int | None = None) -> list[tuple]:
+    """The keys a run like ``config`` (in a process of ``group_size`` runs, where given) is measured under and
+    looked up by, the most specific first: its class and task, its task, its class, neither."""
+    task = _task_of(config)
+    keys = [(group_size, task), (None, task), (group_size, None), (None, None)]  # a None twice: one key
+    return list(dict.fromkeys(_rate_key(config, g, t) for g, t in keys))
 
 
 def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
@@ -433,12 +452,16 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
     """Median core-seconds per run-step of the finished attempts under ``roots``, by (algo, hidden,
     depth, batch size, precision), from the attempt logs' ``end`` lines: the wall-clock time of the
     attempt's process over the run-steps it trained (each process has one core). Attempts of fewer
-    than ``MIN_MEASURED_STEPS`` steps are left out. An end line that records its ``group_size`` counts a second
-    time under that key with its class appended (``_rate_key``: single or stacked): a SAC-BC or ZNSAC-BC run
-    alone costs 1.3-1.5x a stacked one per run-step (the medians of sessions 10-22: SAC-BC on the AMD EPYC 0.0201
-    s alone against 0.0155 stacked, ZNSAC-BC 0.0206 against 0.0158, SAC-BC on the Xeon 2.80 GHz 0.021 against
-    0.014; TD3-BC about the same either way), and the pooled median, mostly stacks, put the deadline's single
-    runs short (session 22's last one ended 8 minutes after it).
+    than ``MIN_MEASURED_STEPS`` steps are left out. Each end line counts under the pooled key and under the keys
+    that name its class (an end line's ``group_size``: single or stacked) and its dataset's task
+    (``_rate_keys``); :func:`core_s_per_step` takes the most specific one measured. A SAC-BC or ZNSAC-BC run
+    alone costs 1.3-1.5x a stacked one per run-step (the medians of sessions 10-22: SAC-BC on the AMD EPYC
+    0.0201 s alone against 0.0155 stacked, ZNSAC-BC 0.0206 against 0.0158, SAC-BC on the Xeon 2.80 GHz 0.021
+    against 0.014; TD3-BC about the same either way), and an ant run about twice a hopper or walker2d one
+    (TD3-BC stacked on the EPYC: ant 0.0169, halfcheetah 0.0097, hopper 0.0085, walker2d 0.0070; its
+    evaluations' episodes run their full 1,000 steps in a costlier simulation). The pooled median, mostly stacks
+    of the cheaper tasks, put the deadline's single runs short (session 22's last one ended 8 minutes after it)
+    and session 23's ant stack at 0.0097 (it ran at 0.015).
 
     With ``cpu`` (a model name, ``train.cpu_model()``), the rates are this CPU's: a key measured on it
     (an end line's ``cpu``; older lines have none, and count as one CPU) takes the median of those
@@ -472,8 +495,7 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
                 long_enough = rec.get("steps_trained", 0) >= MIN_MEASURED_STEPS
                 if rec.get("event") == "end" and rec.get("status") == "done" and rate and long_enough:
                     mine = rec.get("cpu") if cpu is not None else None  # without ``cpu``, one pool
-                    keys = [_rate_key(config)] + ([_rate_key(config, rec["group_size"])] if rec.get("group_size") else [])
-                    for key in keys:
+                    for key in _rate_keys(config, rec.get("group_size")):
                         by_cpu.setdefault(mine, {}).setdefault(key, []).append(float(rate))
     med = statistics.median
 
@@ -485,32 +507,52 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
                 for k, v in rates.items():
                     others.setdefault(k, []).extend(v)
         own = {k: med(v) for k, v in by_cpu.get(c, {}).items()}
-        ratios = [own[k] / med(v) for k, v in others.items() if k in own and k[-1] not in _STACK_CLASSES]
+        ratios = [own[k] / med(v) for k, v in others.items() if k in own and k[-2:] == (None, None)]
         out = {k: med(v) * med(ratios) for k, v in others.items()} if ratios else {}
         return {**out, **own}, bool(ratios)
 
     if cpu is None:
-        return estimate(None)[0]
+        return _with_task_factors(estimate(None)[0])
     rates, scaled = estimate(cpu)
     if not scaled:
         for other in by_cpu.keys() - {cpu}:
             for k, v in estimate(other)[0].items():
                 if k not in rates or (k not in by_cpu.get(cpu, {}) and v > rates[k]):
                     rates[k] = v
-    return rates
+    return _with_task_factors(rates)
+
+
+def _with_task_factors(rates: dict[tuple, float]) -> dict[tuple, float]:
+    """``rates`` with the keys of each task that an algorithm has no run on filled in: its rate over the tasks
+    (each class's, and pooled) times the task's factor, the median over the algorithms measured on it of their
+    rate there over their pooled rate. ZNSAC-BC's first ant runs are so estimated at ant's cost, about 1.7x
+    its pooled median, rather than at the cheaper tasks' (a stack admitted at the pooled rate would have
+    ended after the session). A key measured is kept; a task no algorithm has a factor for adds nothing."""
+    import statistics
+
+    pooled = {k[:5]: v for k, v in rates.items() if k[5:] == (None, None)}
+    factors: dict[str, list[float]] = {}
+    for k, v in rates.items():
+        if k[5] is None and k[6] is not None and pooled.get(k[:5]):
+            factors.setdefault(k[6], []).append(v / pooled[k[:5]])
+    out = dict(rates)
+    for k, v in rates.items():
+        if k[6] is None:
+            for task, f in factors.items():
+                if k[:5] + (None, task) not in rates:  # no run of this algorithm on the task
+                    out.setdefault(k[:6] + (task,), v * statistics.median(f))
+    return out
 
 
 def core_s_per_step(config: Config | dict, rates: dict[tuple, float] | None = None,
                     group_size: int | None = None) -> tuple[float, str]:
-    """Core-seconds per step of a run like ``config``: measured (``rates``) or the default; and which. With
-    ``group_size`` (the runs in its process), the rate measured for its class (single or stacked) where
-    ``rates`` has one, else the pooled one."""
+    """Core-seconds per step of a run like ``config``: measured (``rates``) or the default; and which. The
+    measured rate is that of the most specific key ``rates`` has (``_rate_keys``): the run's class (single or
+    stacked, with ``group_size``, the runs in its process) and its task, its task, its class, else the pooled one."""
     c = config.to_dict() if isinstance(config, Config) else config
-    key = _rate_key(c)
-    if rates and group_size is not None and _rate_key(c, group_size) in rates:
-        return rates[_rate_key(c, group_size)], "measured"
-    if rates and key in rates:
-        return rates[key], "measured"
+    for key in _rate_keys(c, group_size) if rates else ():
+        if key in rates:
+            return rates[key], "measured"
     paper_size = c["hidden"] == 256 and c["depth"] == 2
     if paper_size and c["algo"] in DEFAULT_CORE_S_PER_STEP:
         return DEFAULT_CORE_S_PER_STEP[c["algo"]], "default"
