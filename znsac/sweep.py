@@ -526,7 +526,7 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
 def _with_task_factors(rates: dict[tuple, float]) -> dict[tuple, float]:
     """``rates`` with the keys of each task that an algorithm has no run on filled in: its rate over the tasks
     (each class's, and pooled) times the task's factor, the median over the algorithms measured on it of their
-    rate there over their pooled rate. ZNSAC-BC's first ant runs are so estimated at ant's cost, about 1.7x
+    rate there over their pooled rate. ZNSAC-BC's first ant runs are so estimated at ant's cost, about 1.6x
     its pooled median, rather than at the cheaper tasks' (a stack admitted at the pooled rate would have
     ended after the session). A key measured is kept; a task no algorithm has a factor for adds nothing."""
     import statistics
