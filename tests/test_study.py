@@ -183,7 +183,7 @@ def test_ready_work_counts_the_lines_up_to_the_first_that_waits_for_a_dataset(pi
     q = tmp_path / "queue.txt"
     q.write_text("table1 hopper-medium td3_bc\nrho_sweep hopper-medium sac_bc\ntable1 hopper-medium td3_bc\n"
                  "table1 hopper-medium,hopper-random sac_bc\nablation hopper-medium\n")
-    key = lambda algo: (algo, 256, 2, 256, "fp32")  # noqa: E731
+    key = lambda algo: (algo, 256, 2, 256, "fp32", None, None)  # noqa: E731  (the pooled key: sweep._rate_key)
     rates = {key("td3_bc"): 0.01, key("sac_bc"): 0.02}
     # table1 td3_bc: 3 runs x 100k x 0.01; rho_sweep's mean-abs arm: 5 rhos x 3 seeds x 100k x 0.02; the
     # repeated line adds nothing; the hopper-random line waits, and its hopper-medium runs count (3 x 2,000 s);
