@@ -457,12 +457,12 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
     (``_rate_keys``); :func:`core_s_per_step` takes the most specific one measured. A SAC-BC or ZNSAC-BC run
     alone costs 1.3-1.5x a stacked one per run-step (the medians of sessions 10-22: SAC-BC on the AMD EPYC
     0.0201 s alone against 0.0155 stacked, ZNSAC-BC 0.0206 against 0.0158, SAC-BC on the Xeon 2.80 GHz 0.021
-    against 0.014; TD3-BC about the same either way), and an ant run about twice a hopper or walker2d one
+    against 0.014; TD3-BC about the same either way), and an ant run about 1.6x the pooled rate
     (TD3-BC stacked on the EPYC: ant 0.0169, halfcheetah 0.0097, hopper 0.0085, walker2d 0.0070: Ant-v5's
     observations have 105 dimensions, and its evaluations step a slower simulation, 860 us a step on that EPYC
     against HalfCheetah-v5's 150). The pooled median, mostly stacks
     of the cheaper tasks, put the deadline's single runs short (session 22's last one ended 8 minutes after it)
-    and session 23's ant stack at 0.0097 (it ran at 0.015).
+    and session 23's TD3-BC ant stack at 0.0097 (its end line: 0.0130).
 
     With ``cpu`` (a model name, ``train.cpu_model()``), the rates are this CPU's: a key measured on it
     (an end line's ``cpu``; older lines have none, and count as one CPU) takes the median of those
