@@ -59,9 +59,17 @@ def test_toc_has_every_chapter_of_the_issue():
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
+def repo_table1():
+    """``data/table1.csv``'s bytes before the build (None where the checkout has none)."""
+    path = REPO / "data" / "table1.csv"
+    return path.read_bytes() if path.is_file() else None
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory, repo_table1):  # repo_table1 first: its bytes are read before the build
     out = tmp_path_factory.mktemp("book")
-    env = {**os.environ, "ZNSAC_SMOKE_PRESET": os.environ.get("ZNSAC_SMOKE_PRESET", "tiny")}
+    env = {**os.environ, "ZNSAC_SMOKE_PRESET": os.environ.get("ZNSAC_SMOKE_PRESET", "tiny"),
+           "ZNSAC_TABLE1_CSV": str(out / "table1.csv")}  # the table notebook's CSV, kept out of the repo
     env.pop("MPLBACKEND", None)  # the kernel's inline backend draws the figures; Agg would drop them
     cmd = [str(Path(sys.executable).with_name("jupyter-book")), "build", str(REPO), "-W", "-n", "--keep-going",
            "--path-output", str(out)]
@@ -100,6 +108,16 @@ def test_every_image_a_page_references_is_in_the_html(built):
 def test_figure_pages_show_figures(built, doc):
     refs = page_refs(built / f"{doc}.html")
     assert any(src.endswith((".png", ".svg", ".jpg")) for src in refs.images), f"{doc}: no figure"
+
+
+@pytest.mark.slow
+def test_the_build_writes_table1_csv_outside_the_repo(repo_table1, built):
+    """The table notebook writes its CSV where ``$ZNSAC_TABLE1_CSV`` says; the committed
+    ``data/table1.csv`` is left as it was (``make book`` is what rewrites it)."""
+    written = built.parents[1] / "table1.csv"
+    assert written.is_file() and written.read_text().startswith("algo,dataset,source,")
+    path = REPO / "data" / "table1.csv"
+    assert (path.read_bytes() if path.is_file() else None) == repo_table1
 
 
 @pytest.mark.slow
