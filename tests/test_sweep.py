@@ -336,7 +336,7 @@ def test_measured_rates_for_one_cpu_take_its_own_and_scale_the_others_by_its_rat
             results.atomic_write_json(run.out / results.CONFIG_FILE, {"config": run.config.to_dict()})
             line = {"event": "end", "status": "done", "steps_trained": 100_000, "core_s_per_step": rate}
             sweep._append_attempt(run.out, line if cpu is None else {**line, "cpu": cpu})
-    by_algo = lambda rates: {k[0]: v for k, v in rates.items() if k[-2:] == (None, None)}  # noqa: E731
+    by_algo = lambda rates: {k.algo: v for k, v in rates.items() if k.is_pooled}  # noqa: E731
     assert by_algo(sweep.measured_rates(tmp_path)) == pytest.approx({"sac_bc": 0.015, "td3_bc": 0.010, "bcq": 0.070})
     assert by_algo(sweep.measured_rates(tmp_path, cpu="slow")) == pytest.approx(
         {"sac_bc": 0.020, "td3_bc": 0.020, "bcq": 0.070})  # td3_bc's 0.010 elsewhere, times 2
@@ -410,8 +410,8 @@ def test_measured_rates_keep_single_runs_apart_from_stacked_ones(tmp_path):
 
 
 def test_measured_rates_keep_each_task_apart(tmp_path):
-    """An ant run costs about twice a hopper one per step (its evaluation episodes): a task's runs are
-    estimated at that task's rate where it has one, the most specific measured key first."""
+    """An ant run costs more per step than a hopper one (Ant-v5's larger observations and slower simulation):
+    a task's runs are estimated at that task's rate where it has one, the most specific measured key first."""
     runs = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium,ant-medium,walker2d-medium",
                         algos="td3_bc", seeds="0-1")
     lines = {"hopper-medium": [(3, 0.008), (3, 0.008)], "ant-medium": [(3, 0.016), (1, 0.020)]}
@@ -445,6 +445,19 @@ def test_measured_rates_keep_each_task_apart(tmp_path):
     assert sweep.core_s_per_step(sac_ant, rates, group_size=3)[0] == pytest.approx(0.015)
     assert sweep.core_s_per_step(sac_ant, rates)[0] == pytest.approx(0.015)
     assert sweep.core_s_per_step(sac.config, rates)[0] == pytest.approx(0.010)  # measured on hopper: its own
+    assert sweep.RateKey("sac_bc", 256, 2, 256, "fp32", None, "ant") in rates  # filled in by the factor
+
+
+def test_rate_key_fields_and_pooling():
+    config = {"algo": "sac_bc", "hidden": 256, "depth": 2, "batch_size": 256, "precision": "bf16",
+              "dataset": "znsac-ant-medium-v5"}
+    (stacked_ant, ant, stacked, pooled) = sweep._rate_keys(config, group_size=3)
+    assert (stacked_ant.stack_class, stacked_ant.task) == ("stacked", "ant")
+    assert (ant.stack_class, ant.task, stacked.stack_class, stacked.task) == (None, "ant", "stacked", None)
+    assert stacked_ant.pooled == pooled == ("sac_bc", 256, 2, 256, "bf16", None, None)  # a plain tuple is the key
+    assert pooled.is_pooled and not ant.is_pooled and not stacked.is_pooled
+    assert sweep._rate_keys(config, group_size=1)[0].stack_class == "single"
+    assert sweep._rate_keys({**config, "dataset": "not-a-dataset"}) == [pooled]  # no task read: the pooled key only
 
 
 def test_until_defers_what_would_end_too_late_and_splits_a_stack_that_does_not_fit(tmp_path, data_dir):

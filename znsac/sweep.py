@@ -59,7 +59,7 @@ import uuid
 from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
 
 from znsac.config import Config, canonical_algo, offline_algos
 from znsac.errors import ConfigError
@@ -417,12 +417,35 @@ def runs_that_fit(run_seconds: Callable[[int], Sequence[float]], n: int, left_s:
     return next((m for m in range(n, 0, -1) if margin * sum(run_seconds(m)) <= left_s), 0)
 
 
-def _rate_key(config: dict, group_size: int | None = None, task: str | None = None) -> tuple:
-    """A key of ``measured_rates``: (algo, hidden, depth, batch size, precision, class, task). The class is
-    ``"single"`` (one run in its process) or ``"stacked"`` where ``group_size`` is given, the task (``hopper``,
-    ``ant``, ...) where ``task`` is; ``None`` pools over it. ``_rate_key(config)`` is the pooled key."""
-    return (config["algo"], config["hidden"], config["depth"], config["batch_size"], config.get("precision", "fp32"),
-            None if group_size is None else _STACK_CLASSES[group_size > 1], task)
+class RateKey(NamedTuple):
+    """A key of ``measured_rates``: the run's model and precision, its class (``"single"``, one run in its
+    process, or ``"stacked"``) and its task (``hopper``, ``ant``, ...); ``None`` in the last two pools over
+    them. A plain tuple of the same seven fields is the same key."""
+
+    algo: str
+    hidden: int
+    depth: int
+    batch_size: int
+    precision: str
+    stack_class: str | None = None
+    task: str | None = None
+
+    @property
+    def pooled(self) -> RateKey:
+        """This key over every class and task."""
+        return self._replace(stack_class=None, task=None)
+
+    @property
+    def is_pooled(self) -> bool:
+        return self.stack_class is None and self.task is None
+
+
+def _rate_key(config: dict, group_size: int | None = None, task: str | None = None) -> RateKey:
+    """The ``measured_rates`` key of a run like ``config``: of its class where ``group_size`` is given, of
+    ``task`` where it is. ``_rate_key(config)`` is the pooled key."""
+    return RateKey(config["algo"], config["hidden"], config["depth"], config["batch_size"],
+                   config.get("precision", "fp32"), None if group_size is None else _STACK_CLASSES[group_size > 1],
+                   task)
 
 
 _STACK_CLASSES = ("single", "stacked")
@@ -439,7 +462,7 @@ def _task_of(config: dict) -> str | None:
         return None
 
 
-def _rate_keys(config: dict, group_size: int | None = None) -> list[tuple]:
+def _rate_keys(config: dict, group_size: int | None = None) -> list[RateKey]:
     """The keys a run like ``config`` (in a process of ``group_size`` runs, where given) is measured under and
     looked up by, the most specific first: its class and task, its task, its class, neither."""
     task = _task_of(config)
@@ -448,9 +471,9 @@ def _rate_keys(config: dict, group_size: int | None = None) -> list[tuple]:
 
 
 def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
-                   cpu: str | None = None) -> dict[tuple, float]:
-    """Median core-seconds per run-step of the finished attempts under ``roots``, by (algo, hidden,
-    depth, batch size, precision), from the attempt logs' ``end`` lines: the wall-clock time of the
+                   cpu: str | None = None) -> dict[RateKey, float]:
+    """Median core-seconds per run-step of the finished attempts under ``roots``, by :class:`RateKey` (algo,
+    hidden, depth, batch size, precision, class, task), from the attempt logs' ``end`` lines: the wall-clock time of the
     attempt's process over the run-steps it trained (each process has one core). Attempts of fewer
     than ``MIN_MEASURED_STEPS`` steps are left out. Each end line counts under the pooled key and under the keys
     that name its class (an end line's ``group_size``: single or stacked) and its dataset's task
@@ -478,7 +501,7 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
 
     if isinstance(roots, (str, os.PathLike)):
         roots = [roots]
-    by_cpu: dict[str | None, dict[tuple, list[float]]] = {}  # cpu -> key -> rates
+    by_cpu: dict[str | None, dict[RateKey, list[float]]] = {}  # cpu -> key -> rates
     for root in roots:
         root = Path(root)
         if not root.exists():
@@ -500,15 +523,15 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
                         by_cpu.setdefault(mine, {}).setdefault(key, []).append(float(rate))
     med = statistics.median
 
-    def estimate(c) -> tuple[dict[tuple, float], bool]:
+    def estimate(c) -> tuple[dict[RateKey, float], bool]:
         """CPU ``c``'s rates, and whether it had a ratio to scale the others' keys by."""
-        others: dict[tuple, list[float]] = {}
+        others: dict[RateKey, list[float]] = {}
         for other, rates in by_cpu.items():
             if other != c:
                 for k, v in rates.items():
                     others.setdefault(k, []).extend(v)
         own = {k: med(v) for k, v in by_cpu.get(c, {}).items()}
-        ratios = [own[k] / med(v) for k, v in others.items() if k in own and k[-2:] == (None, None)]
+        ratios = [own[k] / med(v) for k, v in others.items() if k in own and k.is_pooled]
         out = {k: med(v) * med(ratios) for k, v in others.items()} if ratios else {}
         return {**out, **own}, bool(ratios)
 
@@ -523,7 +546,7 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
     return _with_task_factors(rates)
 
 
-def _with_task_factors(rates: dict[tuple, float]) -> dict[tuple, float]:
+def _with_task_factors(rates: Mapping[tuple, float]) -> dict[RateKey, float]:
     """``rates`` with the keys of each task that an algorithm has no run on filled in: its rate over the tasks
     (each class's, and pooled) times the task's factor, the median over the algorithms measured on it of their
     rate there over their pooled rate. ZNSAC-BC's first ant runs are so estimated at ant's cost, about 1.6x
@@ -531,21 +554,22 @@ def _with_task_factors(rates: dict[tuple, float]) -> dict[tuple, float]:
     ended after the session). A key measured is kept; a task no algorithm has a factor for adds nothing."""
     import statistics
 
-    pooled = {k[:5]: v for k, v in rates.items() if k[5:] == (None, None)}
+    rates = {RateKey(*k): v for k, v in rates.items()}
+    pooled = {k: v for k, v in rates.items() if k.is_pooled}
     factors: dict[str, list[float]] = {}
     for k, v in rates.items():
-        if k[5] is None and k[6] is not None and pooled.get(k[:5]):
-            factors.setdefault(k[6], []).append(v / pooled[k[:5]])
+        if k.stack_class is None and k.task is not None and pooled.get(k.pooled):
+            factors.setdefault(k.task, []).append(v / pooled[k.pooled])
     out = dict(rates)
     for k, v in rates.items():
-        if k[6] is None:
+        if k.task is None:
             for task, f in factors.items():
-                if k[:5] + (None, task) not in rates:  # no run of this algorithm on the task
-                    out.setdefault(k[:6] + (task,), v * statistics.median(f))
+                if k.pooled._replace(task=task) not in rates:  # no run of this algorithm on the task
+                    out.setdefault(k._replace(task=task), v * statistics.median(f))
     return out
 
 
-def core_s_per_step(config: Config | dict, rates: dict[tuple, float] | None = None,
+def core_s_per_step(config: Config | dict, rates: Mapping[tuple, float] | None = None,
                     group_size: int | None = None) -> tuple[float, str]:
     """Core-seconds per step of a run like ``config``: measured (``rates``) or the default; and which. The
     measured rate is that of the most specific key ``rates`` has (``_rate_keys``): the run's class (single or
@@ -560,7 +584,7 @@ def core_s_per_step(config: Config | dict, rates: dict[tuple, float] | None = No
     return DEFAULT_CORE_S_PER_STEP.get(c["algo"], _FALLBACK_CORE_S_PER_STEP), "default"
 
 
-def grid_table(budgets: Sequence[str] = tuple(BUDGETS), rates: dict[tuple, float] | None = None,
+def grid_table(budgets: Sequence[str] = tuple(BUDGETS), rates: Mapping[tuple, float] | None = None,
                results: str | os.PathLike = "runs/sweeps", by_algo: bool = False):
     """Every grid at every budget: runs, steps per run and the CPU-hours (core-hours) they take at
     the measured (``rates``), else default speed; one row per algorithm too with ``by_algo``. A
@@ -1114,7 +1138,7 @@ def write_manifest(runs: Sequence[RunSpec], grid: str, budget: str) -> None:
 
 def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int | None = None,
               address: str | None = None, group_size: int = GROUP_SIZE, grid: str = "custom",
-              budget: str = "custom", until: float | None = None, rates: dict[tuple, float] | None = None,
+              budget: str = "custom", until: float | None = None, rates: Mapping[tuple, float] | None = None,
               log: Callable[[str], None] = print) -> SweepReport:
     """Train every unfinished run of ``runs``; finished runs are skipped, killed ones resume.
 
