@@ -998,6 +998,7 @@ STUDY_PARTS: tuple[tuple[str, str, tuple[str, ...] | None], ...] = (
     ("Side study: SAC-BC and ZNSAC-BC with the temperature fixed", "alpha_fixed", None),
     ("Side study: ZNSAC-BC with a smaller rho on halfcheetah-expert", "rho_expert", None),
     ("Side study: SAC-BC with a larger rho on halfcheetah-expert", "rho_expert_sac_bc", None),
+    ("Side study: behaviour cloning (TD3-BC with rho = 0) on ant-expert and ant-medium-expert", "bc_reference", None),
 )
 
 

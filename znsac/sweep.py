@@ -157,6 +157,10 @@ RHO_EXPERT_RHOS = (0.5, 1.0)
 #: The rho of the rho_expert_sac_bc grid, SAC-BC's only: 2.5 times the ratio of the two weights measured there at
 #: rho = 2.5 (the ablation page's weight table), rounded, so that SAC-BC's weight rho / mean|Q| starts near ZNSAC-BC's.
 RHO_EXPERT_SAC_BC_RHOS = (16.0,)
+#: The datasets of the bc_reference grid: our ant datasets with an expert's data, where TD3-BC, SAC-BC and ZNSAC-BC
+#: score near a policy that stands still (about 31 D4RL points: Ant-v5 pays 1 a step for staying up) although the
+#: expert behind the data scores about 91.
+BC_REFERENCE_DATASETS = ("ant-expert", "ant-medium-expert")
 #: The temperature of the alpha_fixed grid: Spinning Up's SAC default (a fixed alpha = 0.2), of the order of
 #: the 0.42 at which SAC-BC's automatic tuning settles on our hopper-medium.
 FIXED_ALPHA = 0.2
@@ -186,6 +190,10 @@ GRIDS: dict[str, Grid] = {
                               "rho_expert: does SAC-BC with a weight of ZNSAC-BC's size fail too? (not in the paper)",
                               algos=("sac_bc",), datasets=(RHO_EXPERT_DATASET,), q_normalizations=("mean_abs",),
                               rhos=RHO_EXPERT_SAC_BC_RHOS),
+    "bc_reference": Grid("bc_reference", "TD3-BC with rho = 0 on ant-expert and ant-medium-expert: lambda = 0, so its "
+                         "actor loss is the BC term alone (behaviour cloning; the critic is trained beside it and not "
+                         "used): what do our ant datasets give without the RL term? (not in the paper)",
+                         algos=("td3_bc",), datasets=BC_REFERENCE_DATASETS, rhos=(0.0,)),
     "bf16_check": Grid("bf16_check", "every offline algorithm with bf16 autocast on the ablation's three datasets: "
                        "the side-by-side with Table 1's fp32 runs (same seeds) that bf16 must pass, algorithm by "
                        "algorithm, before it is used for that algorithm's study numbers (BCQ, whose step is its "
