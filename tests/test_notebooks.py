@@ -441,6 +441,26 @@ def test_notebooks_read_records_when_there_are_some(tmp_path):
         ("sac_bc", 2, 2), ("td3_bc", 3, 2), ("znsac_bc", 2, 2)]
 
 
+@pytest.mark.slow
+def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
+    """The grid bc_reference's runs (TD3-BC at rho = 0) are read beside Table 1's runs on the same datasets,
+    and the verdict "behaviour cloning beats TD3-BC" is computed from them (here BC is 50 points higher)."""
+    for seed in (0, 1, 2):
+        fake_run(tmp_path / "bc_reference", "td3_bc", "ant-expert", seed, 1000, [88.0 + seed, 90.0 + seed], rho=0.0)
+        fake_run(tmp_path / "table1", "td3_bc", "ant-expert", seed, 1000, [38.0 + seed, 40.0 + seed])
+    fake_run(tmp_path / "table1", "sac_bc", "ant-expert", 0, 1000, [30.0, 32.0])
+    out = tmp_path / "table1.ipynb"
+    papermill.execute_notebook(str(REPO / "notebooks" / "table1.ipynb"), str(out),
+                               parameters={"results_dir": str(tmp_path), "table_csv": str(tmp_path / "t.csv")},
+                               kernel_name="python3", progress_bar=False, cwd=str(REPO))
+    outputs = json.dumps([c.outputs for c in nbformat.read(out, 4).cells if c.cell_type == "code"], ensure_ascii=False)
+    assert "no runs of the grid bc_reference" not in outputs
+    assert "BC (TD3-BC, ρ = 0)" in outputs and "90.0 [89.0, 91.0] (3)" in outputs  # BC's cell, its 3 seeds
+    assert "supported: +50.0" in outputs  # BC − TD3-BC over the one dataset
+    written = pd.read_csv(tmp_path / "t.csv")
+    assert sorted(zip(written["algo"], written["n_seeds"])) == [("sac_bc", 1), ("td3_bc", 3)]  # Table 1 keeps rho 2.5
+
+
 def test_behaviour_table_and_curves(tmp_path):
     folder = tmp_path / "hopper"
     folder.mkdir()
