@@ -158,8 +158,8 @@ RHO_EXPERT_RHOS = (0.5, 1.0)
 #: rho = 2.5 (the ablation page's weight table), rounded, so that SAC-BC's weight rho / mean|Q| starts near ZNSAC-BC's.
 RHO_EXPERT_SAC_BC_RHOS = (16.0,)
 #: The datasets of the bc_reference grid: our ant datasets with an expert's data, where TD3-BC, SAC-BC and ZNSAC-BC
-#: score near a policy that stands still (about 31 D4RL points: Ant-v5 pays 1 a step for staying up) although the
-#: expert behind the data scores about 91.
+#: score near a policy that stands still (Ant-v5 pays ``healthy_reward`` a step for staying up) although the expert
+#: behind the data scores far higher (the Table 1 page's section on ant gives both, from the records and the manifest).
 BC_REFERENCE_DATASETS = ("ant-expert", "ant-medium-expert")
 #: The temperature of the alpha_fixed grid: Spinning Up's SAC default (a fixed alpha = 0.2), of the order of
 #: the 0.42 at which SAC-BC's automatic tuning settles on our hopper-medium.
