@@ -444,9 +444,12 @@ def test_notebooks_read_records_when_there_are_some(tmp_path):
 @pytest.mark.slow
 def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
     """The grid bc_reference's runs (TD3-BC at rho = 0) are read beside Table 1's runs on the same datasets,
-    and the verdict "behaviour cloning beats TD3-BC" is computed from them (here BC is 50 points higher)."""
+    and the verdict "behaviour cloning beats TD3-BC" is computed from them (here BC is 50 points higher).
+    The grid rho_ant's runs (TD3-BC at rho 0.5 and 1) make the score against rho, 0 to 2.5, with its verdicts."""
     for seed in (0, 1, 2):
         fake_run(tmp_path / "bc_reference", "td3_bc", "ant-expert", seed, 1000, [88.0 + seed, 90.0 + seed], rho=0.0)
+        fake_run(tmp_path / "rho_ant", "td3_bc", "ant-expert", seed, 1000, [70.0 + seed, 72.0 + seed], rho=0.5)
+        fake_run(tmp_path / "rho_ant", "td3_bc", "ant-expert", seed, 1000, [50.0 + seed, 52.0 + seed], rho=1.0)
         fake_run(tmp_path / "table1", "td3_bc", "ant-expert", seed, 1000, [38.0 + seed, 40.0 + seed])
     fake_run(tmp_path / "table1", "sac_bc", "ant-expert", 0, 1000, [30.0, 32.0])
     out = tmp_path / "table1.ipynb"
@@ -457,6 +460,10 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
     assert "no runs of the grid bc_reference" not in outputs
     assert "BC (TD3-BC, ρ = 0)" in outputs and "90.0 [89.0, 91.0] (3)" in outputs  # BC's cell, its 3 seeds
     assert "supported: +50.0" in outputs  # BC − TD3-BC over the one dataset
+    assert "no runs of the grid rho_ant" not in outputs
+    for rho, shown in ((0.5, "72.0 [71.0, 73.0] (3)"), (1.0, "52.0 [51.0, 53.0] (3)")):
+        assert f"TD3-BC, ρ = {rho:g}" in outputs and shown in outputs
+    assert "supported: +32.0" in outputs and "supported: +18.0" in outputs  # rho 0.5 − 2.5, then BC − rho 0.5
     written = pd.read_csv(tmp_path / "t.csv")
     assert sorted(zip(written["algo"], written["n_seeds"])) == [("sac_bc", 1), ("td3_bc", 3)]  # Table 1 keeps rho 2.5
 
@@ -484,8 +491,8 @@ def test_behaviour_table_and_curves(tmp_path):
 def test_study_progress_counts_finished_and_shared_runs(tmp_path):
     from znsac import sweep
 
-    assert book.study_progress(tmp_path)["finished"].tolist() == [0, 0, 0, 0, 0, 0, 0, 0]
-    assert book.study_progress(tmp_path)["of them bf16"].tolist() == [0, 0, 0, 0, 0, 0, 0, 0]
+    assert book.study_progress(tmp_path)["finished"].tolist() == [0] * 9
+    assert book.study_progress(tmp_path)["of them bf16"].tolist() == [0] * 9
     for seed in (0, 1, 2):
         (spec,) = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium", algos="td3_bc", seeds=str(seed))
         spec.out.mkdir(parents=True)
@@ -493,9 +500,9 @@ def test_study_progress_counts_finished_and_shared_runs(tmp_path):
         results.atomic_write_json(spec.out / results.DONE_FILE, {"status": "done", "steps": spec.config.steps})
     p = book.study_progress(tmp_path).set_index("grid", append=True)
     table1, baselines, ablation, rho, alpha_fixed, *side = p["finished"].tolist()
-    assert (table1, baselines, rho, alpha_fixed, *side) == (3, 0, 0, 0, 0, 0, 0)  # a fixed temperature is another run
+    assert (table1, baselines, rho, alpha_fixed, *side) == (3, 0, 0, 0, 0, 0, 0, 0)  # a fixed temperature is another run
     assert ablation == 3  # TD3-BC at rho 2.5 on hopper-medium is also the ablation's fixed-lambda TD3-BC
-    assert p["runs"].tolist() == [180, 120, 36, 90, 18, 6, 3, 6]
+    assert p["runs"].tolist() == [180, 120, 36, 90, 18, 6, 3, 6, 6]
     assert p["datasets complete"].tolist()[0] == "0 of 20"
     # a run on another draw of the committed dataset is not the study's (find_study_runs)
     entry, md = hopper_medium_recipe()

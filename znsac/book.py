@@ -48,6 +48,7 @@ DEFAULT_RUNS = "runs/notebooks"
 #: The paper's Table 1, transcribed once from the paper's text (source named in the file).
 PAPER_TABLE1_CSV = REPO / "data" / "paper_table1.csv"
 
+#: The three agents of the paper's method (Table 1's rows): TD3-BC, SAC-BC and ZNSAC-BC.
 ALGOS = ("td3_bc", "sac_bc", "znsac_bc")
 ALGO_LABELS = {"td3_bc": "TD3-BC", "sac_bc": "SAC-BC", "znsac_bc": "ZNSAC-BC", "sac": "SAC", "iql": "IQL",
                "bcq": "BCQ"}
@@ -984,14 +985,14 @@ def all_records(results_dir: str | os.PathLike = DEFAULT_RESULTS, preset: str | 
     recs = _finished([repo_path(results_dir)])
     if recs:
         return "study", recs
-    runs = get_runs([algo_variant(a) for a in ("td3_bc", "sac_bc", "znsac_bc")], dataset=None, rhos=[2.5],
+    runs = get_runs([algo_variant(a) for a in ALGOS], dataset=None, rhos=[2.5],
                     results_dir=results_dir, preset=preset)
     return runs.source, runs.records
 
 
 #: The study's parts at the reduced budget: (part, grid, algorithms or None for the grid's own).
 STUDY_PARTS: tuple[tuple[str, str, tuple[str, ...] | None], ...] = (
-    ("Table 1: TD3-BC, SAC-BC, ZNSAC-BC on the 20 datasets", "table1", ("td3_bc", "sac_bc", "znsac_bc")),
+    ("Table 1: TD3-BC, SAC-BC, ZNSAC-BC on the 20 datasets", "table1", ALGOS),
     ("Baselines: IQL and BCQ on the 20 datasets", "table1", ("iql", "bcq")),
     ("Ablation: fixed lambda against the z-score, TD3-BC and SAC-BC", "ablation", None),
     ("rho sweep: SAC-BC with either normalization", "rho_sweep", None),
@@ -999,6 +1000,7 @@ STUDY_PARTS: tuple[tuple[str, str, tuple[str, ...] | None], ...] = (
     ("Side study: ZNSAC-BC with a smaller rho on halfcheetah-expert", "rho_expert", None),
     ("Side study: SAC-BC with a larger rho on halfcheetah-expert", "rho_expert_sac_bc", None),
     ("Side study: behaviour cloning (TD3-BC with rho = 0) on ant-expert and ant-medium-expert", "bc_reference", None),
+    ("Side study: TD3-BC with a smaller rho (0.5, 1) on ant-expert", "rho_ant", None),
 )
 
 

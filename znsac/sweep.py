@@ -161,6 +161,12 @@ RHO_EXPERT_SAC_BC_RHOS = (16.0,)
 #: score near a policy that stands still (Ant-v5 pays ``healthy_reward`` a step for staying up) although the expert
 #: behind the data scores far higher (the Table 1 page's section on ant gives both, from the records and the manifest).
 BC_REFERENCE_DATASETS = ("ant-expert", "ant-medium-expert")
+#: The dataset of the rho_ant grid: our ant-expert, where behaviour cloning (rho = 0, grid bc_reference) scores far
+#: above TD3-BC at the paper's rho = 2.5 (the Table 1 page's section on ant).
+RHO_ANT_DATASET = "ant-expert"
+#: The rho values of the rho_ant grid, TD3-BC's only: between behaviour cloning (0) and the paper's 2.5, the first
+#: two of the rho sweep's values. Does the score fall with rho from 0 on, or is there a rho above 0 that beats BC?
+RHO_ANT_RHOS = RHO_SWEEP_RHOS[:2]
 #: The temperature of the alpha_fixed grid: Spinning Up's SAC default (a fixed alpha = 0.2), of the order of
 #: the 0.42 at which SAC-BC's automatic tuning settles on our hopper-medium.
 FIXED_ALPHA = 0.2
@@ -194,6 +200,10 @@ GRIDS: dict[str, Grid] = {
                          "actor loss is the BC term alone (behaviour cloning; the critic is trained beside it and not "
                          "used): what do our ant datasets give without the RL term? (not in the paper)",
                          algos=("td3_bc",), datasets=BC_REFERENCE_DATASETS, rhos=(0.0,)),
+    "rho_ant": Grid("rho_ant", "TD3-BC with a smaller rho (0.5, 1) on ant-expert, between behaviour cloning (rho = 0, "
+                    "grid bc_reference) and the paper's rho = 2.5: how does the score fall as the RL term grows? "
+                    "(not in the paper)",
+                    algos=("td3_bc",), datasets=(RHO_ANT_DATASET,), rhos=RHO_ANT_RHOS),
     "bf16_check": Grid("bf16_check", "every offline algorithm with bf16 autocast on the ablation's three datasets: "
                        "the side-by-side with Table 1's fp32 runs (same seeds) that bf16 must pass, algorithm by "
                        "algorithm, before it is used for that algorithm's study numbers (BCQ, whose step is its "
