@@ -1000,7 +1000,7 @@ STUDY_PARTS: tuple[tuple[str, str, tuple[str, ...] | None], ...] = (
     ("Side study: ZNSAC-BC with a smaller rho on halfcheetah-expert", "rho_expert", None),
     ("Side study: SAC-BC with a larger rho on halfcheetah-expert", "rho_expert_sac_bc", None),
     ("Side study: behaviour cloning (TD3-BC with rho = 0) on ant-expert and ant-medium-expert", "bc_reference", None),
-    ("Side study: TD3-BC with a smaller rho (0.5, 1) on ant-expert", "rho_ant", None),
+    ("Side study: TD3-BC with a smaller rho on ant-expert", "rho_ant", None),
 )
 
 

@@ -200,9 +200,9 @@ GRIDS: dict[str, Grid] = {
                          "actor loss is the BC term alone (behaviour cloning; the critic is trained beside it and not "
                          "used): what do our ant datasets give without the RL term? (not in the paper)",
                          algos=("td3_bc",), datasets=BC_REFERENCE_DATASETS, rhos=(0.0,)),
-    "rho_ant": Grid("rho_ant", "TD3-BC with a smaller rho (0.5, 1) on ant-expert, between behaviour cloning (rho = 0, "
-                    "grid bc_reference) and the paper's rho = 2.5: how does the score fall as the RL term grows? "
-                    "(not in the paper)",
+    "rho_ant": Grid("rho_ant", f"TD3-BC with a smaller rho ({', '.join(f'{r:g}' for r in RHO_ANT_RHOS)}) on "
+                    f"{RHO_ANT_DATASET}, between behaviour cloning (rho = 0, grid bc_reference) and the paper's "
+                    "rho = 2.5: how does the score fall as the RL term grows? (not in the paper)",
                     algos=("td3_bc",), datasets=(RHO_ANT_DATASET,), rhos=RHO_ANT_RHOS),
     "bf16_check": Grid("bf16_check", "every offline algorithm with bf16 autocast on the ablation's three datasets: "
                        "the side-by-side with Table 1's fp32 runs (same seeds) that bf16 must pass, algorithm by "
