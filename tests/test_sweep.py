@@ -496,6 +496,38 @@ def test_until_measures_the_speed_again_before_each_start(tmp_path, data_dir, mo
     assert report.done == [runs[0].name] and report.deferred == [runs[1].name] and speeds == [1.0, 10.0]
 
 
+def test_runs_another_process_holds_are_left_to_it_and_the_rest_stack_together(tmp_path, data_dir):
+    """Two sweeps on one grid: a run held when the sweep starts is never grouped, and one taken after the
+    stacks were made (here, as the sweep logs them) is dropped from its stack before the deadline trims
+    it, so that the stack's free runs still train together rather than one by one."""
+    runs = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-random", algos="td3_bc", seeds="0,1,2,3",
+                        data_dir=data_dir, overrides={"hidden": 32, "batch_size": 64, "steps": 60, "eval_every": 0})
+    key = sweep._rate_key(runs[0].config.to_dict())
+    locks = [sweep._try_lock(runs[3].out)]
+    logs = []
+
+    def log(message):
+        logs.append(message)
+        if "stacked runs" in message:  # the groups are made: another process takes seed 0 now
+            locks.append(sweep._try_lock(runs[0].out))
+
+    # each run: 720 s by estimate with the margin, so 2 of a stack fit in 1,800 s and 3 do not
+    try:
+        report = sweep.run_sweep(runs, workers=1, group_size=4, until=time.time() + 1800, rates={key: 10.0},
+                                 log=log)
+    finally:
+        for lock in locks:
+            lock.close()
+    assert sorted(report.busy) == sorted([runs[0].name, runs[3].name]) and not report.ok
+    assert sorted(report.done) == sorted([runs[1].name, runs[2].name]) and report.deferred == []
+    for r in (runs[1], runs[2]):  # one stack of the two free runs, not each alone
+        assert [a["group"] for a in sweep.read_attempts(r.out) if a["event"] == "start"] == [
+            [runs[1].name, runs[2].name]]
+    assert not sweep.read_attempts(runs[0].out) and not sweep.read_attempts(runs[3].out)
+    assert "1 held by another process (left to it), 3 to train" in logs[0]
+    assert f"znsac sweep: {runs[0].name}: held by another process; left to it" in logs
+
+
 # --------------------------------------------------------------------------- failures
 
 

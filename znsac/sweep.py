@@ -16,7 +16,9 @@ where they stand. The results directory is the whole state:
 - ``sweep_error.json`` holds a failed run's last error (removed when the run later finishes);
 - ``.sweep.lock`` is held (``flock``) by the process training the run, so two sweeps over one
   results directory never train one run at once, and ``sweep_status`` can tell a running run from
-  an interrupted one;
+  an interrupted one. A sweep leaves the runs another process holds to it (``busy`` in its report)
+  and stacks only the rest: when it starts, and again as each of its groups starts, so that the
+  runs of a stack the other took do not leave the stack's remaining runs to train alone;
 - ``<results>/<grid>/<budget>/sweep.json`` lists the grid's runs (every run ever asked for there).
 
 A failed run (an exception, or its worker process died) is reported with its error and retried
@@ -1194,11 +1196,14 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
             report.skipped.append(r.name)
             report.elsewhere[r.name] = str(other)
             shared += 1
+        elif is_running(r.out):  # another sweep trains it now: left out of the stacks made here
+            report.busy.append(r.name)
         else:
             todo.append(r)
     log(f"znsac sweep: {len(runs)} runs, {len(report.skipped)} finished before"
-        + (f" ({shared} of them in another grid)" if shared else "") + f", {len(todo)} to train "
-        f"({backend} backend)")
+        + (f" ({shared} of them in another grid)" if shared else "")
+        + (f", {len(report.busy)} held by another process (left to it)" if report.busy else "")
+        + f", {len(todo)} to train ({backend} backend)")
     entries = generate.manifest_datasets(generate.DEFAULT_MANIFEST) if report.skipped else {}
     skipped = set(report.skipped)
     found = {r.name: Path(report.elsewhere.get(r.name, r.out)) for r in runs if r.name in skipped}
@@ -1244,6 +1249,16 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
         fixed_rates = rates
 
         def admit(group: Group) -> tuple[Group | None, Group | None]:
+            # the runs another sweep took since this one began are left to it, so that they do not leave
+            # this stack's other runs to start alone after them
+            held = [r for r in group.runs if is_running(r.out)]
+            for r in held:
+                report.busy.append(r.name)
+                log(f"znsac sweep: {r.name}: held by another process; left to it")
+            if held:
+                group = Group([r for r in group.runs if r not in held], attempt=group.attempt)
+                if not group.runs:
+                    return None, None
             # measured again at every start: a group that ended in this sweep (the first on a CPU new to
             # the records, say) sets the speed of the next
             if fixed_rates is None:
