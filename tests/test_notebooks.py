@@ -201,7 +201,9 @@ def test_weight_table_sets_the_z_scores_weight_beside_the_fixed_lambdas_per_data
     assert book.weight_table(runs.evals().iloc[:0], runs.metrics(), sac, zn).empty
 
 
-def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5, precision="fp32", dataset_meta=None):
+def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5, precision="fp32", dataset_meta=None, metrics=None):
+    """A finished run's records: its config, one evaluation per score and, with ``metrics`` (a column -> value
+    dict), ten metrics.csv rows of those values."""
     cfg = Config(algo=algo, dataset=dataset, seed=seed, steps=steps, final_evals=2, rho=rho, precision=precision)
     run = root / book.run_dir_name(cfg)
     run.mkdir(parents=True)
@@ -210,6 +212,9 @@ def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5, precision="fp32"
     rows = [{"step": (i + 1) * steps // len(scores), "wall_s": float(i), "return_mean": 1.0, "score": s}
             for i, s in enumerate(scores)]
     results.atomic_write_text(run / results.EVALS_FILE, results.rows_to_csv(rows))
+    if metrics:
+        results.atomic_write_text(run / results.METRICS_FILE, results.rows_to_csv(
+            [{"step": (i + 1) * steps // 10, **metrics} for i in range(10)]))
     results.atomic_write_json(run / results.DONE_FILE, {"status": "done", "steps": steps, "wall_s": 2.0})
     return run
 
@@ -446,11 +451,16 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
     """The grid bc_reference's runs (TD3-BC at rho = 0) are read beside Table 1's runs on the same datasets,
     and the verdict "behaviour cloning beats TD3-BC" is computed from them (here BC is 50 points higher).
     The grid rho_ant's runs (TD3-BC at rho 0.5 and 1) make the score against rho, 0 to 2.5, with its verdicts."""
+    logged = lambda q, mse: {"q_pi_mean": q, "bc_mse": mse}  # noqa: E731 -- the critic's value rises with rho
     for seed in (0, 1, 2):
-        fake_run(tmp_path / "bc_reference", "td3_bc", "ant-expert", seed, 1000, [88.0 + seed, 90.0 + seed], rho=0.0)
-        fake_run(tmp_path / "rho_ant", "td3_bc", "ant-expert", seed, 1000, [70.0 + seed, 72.0 + seed], rho=0.5)
-        fake_run(tmp_path / "rho_ant", "td3_bc", "ant-expert", seed, 1000, [50.0 + seed, 52.0 + seed], rho=1.0)
-        fake_run(tmp_path / "table1", "td3_bc", "ant-expert", seed, 1000, [38.0 + seed, 40.0 + seed])
+        fake_run(tmp_path / "bc_reference", "td3_bc", "ant-expert", seed, 1000, [88.0 + seed, 90.0 + seed], rho=0.0,
+                 metrics=logged(260.0 + seed, 0.018))
+        fake_run(tmp_path / "rho_ant", "td3_bc", "ant-expert", seed, 1000, [70.0 + seed, 72.0 + seed], rho=0.5,
+                 metrics=logged(290.0 + seed, 0.019))
+        fake_run(tmp_path / "rho_ant", "td3_bc", "ant-expert", seed, 1000, [50.0 + seed, 52.0 + seed], rho=1.0,
+                 metrics=logged(310.0 + seed, 0.02))
+        fake_run(tmp_path / "table1", "td3_bc", "ant-expert", seed, 1000, [38.0 + seed, 40.0 + seed],
+                 metrics=logged(360.0 + seed, 0.022))
     fake_run(tmp_path / "table1", "sac_bc", "ant-expert", 0, 1000, [30.0, 32.0])
     out = tmp_path / "table1.ipynb"
     papermill.execute_notebook(str(REPO / "notebooks" / "table1.ipynb"), str(out),
@@ -464,6 +474,9 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
     for rho, shown in ((0.5, "72.0 [71.0, 73.0] (3)"), (1.0, "52.0 [51.0, 53.0] (3)")):
         assert f"TD3-BC, ρ = {rho:g}" in outputs and shown in outputs
     assert "supported: +32.0" in outputs and "supported: +18.0" in outputs  # rho 0.5 − 2.5, then BC − rho 0.5
+    assert ("as ρ goes 0 → 0.5 → 1 → 2.5, the critic's value of its own policy goes 261.0 → 291.0 → 311.0 → 361.0 "
+            "while the score goes 90.0 → 72.0 → 52.0 → 40.0: the critics rank their policies in the reverse order of "
+            "their scores; the BC term goes 0.018 → 0.019 → 0.020 → 0.022") in outputs
     written = pd.read_csv(tmp_path / "t.csv")
     assert sorted(zip(written["algo"], written["n_seeds"])) == [("sac_bc", 1), ("td3_bc", 3)]  # Table 1 keeps rho 2.5
 
