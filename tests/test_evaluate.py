@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from znsac.errors import ConfigError
-from znsac.evaluate import (LockstepEnvs, actor_act_fn, episode_seeds, evaluate_policy, make_env,
+from znsac.evaluate import (LockstepEnvs, actor_act_fn, episode_seeds, evaluate_episodes, evaluate_policy, make_env,
                             resolve_env_id)
 from znsac.networks import TanhGaussianActor, make_generators
 
@@ -83,8 +83,11 @@ class TestEvaluatePolicy:
         seeds = 3 + np.arange(3)
         want, lengths = sequential_returns(falling_policy, "Hopper-v5", seeds, 1000)
         assert (lengths < 200).all()  # it really fell
-        got = evaluate_policy(falling_policy, "Hopper-v5", episodes=3, seed=3)
-        np.testing.assert_array_equal(got[0], want)
+        got = evaluate_episodes(falling_policy, "Hopper-v5", episodes=3, seed=3)
+        np.testing.assert_array_equal(got.returns[0], want)
+        np.testing.assert_array_equal(got.lengths[0], lengths)  # the steps until the fall
+        assert got.lengths.dtype == np.int64
+        np.testing.assert_array_equal(evaluate_policy(falling_policy, "Hopper-v5", episodes=3, seed=3), got.returns)
 
     def test_max_steps_truncates(self):
         env = gym.make("HalfCheetah-v5")
@@ -93,9 +96,9 @@ class TestEvaluatePolicy:
         for _ in range(25):
             obs, reward, *_ = env.step(np.zeros(6, np.float32))
             total += reward
-        got = evaluate_policy(lambda o: np.zeros(o.shape[:-1] + (6,)), "HalfCheetah-v5", episodes=1,
-                              seed=0, max_steps=25)
-        assert got[0, 0] == total
+        got = evaluate_episodes(lambda o: np.zeros(o.shape[:-1] + (6,)), "HalfCheetah-v5", episodes=1,
+                                seed=0, max_steps=25)
+        assert got.returns[0, 0] == total and got.lengths[0, 0] == 25
 
     def test_actor_act_fn_shapes_and_sampling(self):
         actor = TanhGaussianActor(make_generators([0, 1]), 11, 3, hidden=(8, 8))

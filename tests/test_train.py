@@ -53,7 +53,8 @@ def test_cli_run_of_each_algorithm(algo, hopper_random, tmp_path, capsys):
     assert list(rec.evals["step"]) == [500, 1000]
     assert np.isfinite(rec.evals["score"]).all() and np.isfinite(rec.score)
     assert rec.score == pytest.approx(rec.evals["score"].mean())
-    assert set(rec.evals.columns) >= {"return_0", "return_1", "return_mean", "wall_s"}
+    assert set(rec.evals.columns) >= {"return_0", "return_1", "return_mean", "wall_s", "length_0", "length_1"}
+    assert rec.evals[["length_0", "length_1"]].isin(range(1, 1001)).all().all()  # steps each episode lasted
     diag = rec.metrics[rec.metrics["diagnostics"] == 1]
     assert len(diag) == 2 and diag["sign_agree_exact"].between(0, 1).all()
     assert np.isfinite(rec.metrics[["critic_loss", "actor_loss", "bc_mse", "rl_weight"]].to_numpy()).all()

@@ -1,10 +1,10 @@
 """Policy evaluation on Gymnasium MuJoCo tasks: many seeded episodes stepped in lockstep.
 
-``evaluate_policy`` runs ``n_agents * episodes`` environments side by side, each reset once with
+``evaluate_episodes`` runs ``n_agents * episodes`` environments side by side, each reset once with
 its own fixed seed, with one batched call of the policy per step, and returns every environment's
-undiscounted return of its *first* episode. The same seeds are used at every call, so two
-evaluations of the same policy give the same numbers (the original TD3-BC seeds its evaluation
-env with ``seed + 100``: the caller passes that).
+undiscounted return and length of its *first* episode (``evaluate_policy``: the returns alone).
+The same seeds are used at every call, so two evaluations of the same policy give the same numbers
+(the original TD3-BC seeds its evaluation env with ``seed + 100``: the caller passes that).
 
 The environments are made with ``gymnasium.make`` and stepped through ``env.unwrapped`` with the
 time limit (the spec's ``max_episode_steps``, at most ``max_steps``) counted here: the wrappers
@@ -20,6 +20,7 @@ stepping machinery shared with ``znsac.generate``.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -140,7 +141,17 @@ def episode_seeds(seed: int | Sequence[int], n_agents: int, episodes: int) -> np
     return seeds[:, None] + np.arange(episodes, dtype=np.int64)[None, :]
 
 
-def evaluate_policy(
+@dataclass(frozen=True)
+class Episodes:
+    """What ``evaluate_episodes`` measured, ``(n_agents, episodes)`` each: ``returns`` (float64, undiscounted)
+    and ``lengths`` (int64, the steps each episode lasted: below the time limit when the task terminated it,
+    e.g. a fall)."""
+
+    returns: np.ndarray
+    lengths: np.ndarray
+
+
+def evaluate_episodes(
     act_fn: ActFn,
     env_id: str,
     episodes: int = 10,
@@ -148,8 +159,8 @@ def evaluate_policy(
     n_agents: int = 1,
     env_kwargs: dict[str, Any] | None = None,
     max_steps: int = 1000,
-) -> np.ndarray:
-    """Undiscounted returns of ``episodes`` seeded episodes for each of ``n_agents`` policies.
+) -> Episodes:
+    """Returns and lengths of ``episodes`` seeded episodes for each of ``n_agents`` policies.
 
     Args:
       act_fn: ``act_fn(obs) -> actions``, ``obs`` float32 ``(n_agents, episodes, obs_dim)``, actions
@@ -165,7 +176,7 @@ def evaluate_policy(
       max_steps: episode length limit (at most the task's own, 1000 for the four tasks).
 
     Returns:
-      ``(n_agents, episodes)`` float64: the return of each environment's first episode.
+      ``Episodes``: the return and length of each environment's first episode, ``(n_agents, episodes)``.
     """
     if episodes < 1 or n_agents < 1:
         raise ConfigError(f"episodes, n_agents: need >= 1, got {episodes}, {n_agents}")
@@ -174,6 +185,7 @@ def evaluate_policy(
     try:
         obs = np.stack([envs.reset(i, s) for i, s in enumerate(seeds)]).astype(np.float32)
         returns = np.zeros(len(envs), dtype=np.float64)
+        lengths = np.zeros(len(envs), dtype=np.int64)
         alive = np.ones(len(envs), dtype=bool)
         shape = (n_agents, episodes, envs.obs_dim)
         while alive.any():
@@ -182,12 +194,18 @@ def evaluate_policy(
             for i in np.flatnonzero(alive):
                 next_obs, reward, terminated, truncated = envs.step(i, actions[i])
                 returns[i] += reward
+                lengths[i] += 1
                 obs[i] = next_obs
                 if terminated or truncated:
                     alive[i] = False
-        return returns.reshape(n_agents, episodes)
+        return Episodes(returns.reshape(n_agents, episodes), lengths.reshape(n_agents, episodes))
     finally:
         envs.close()
+
+
+def evaluate_policy(act_fn: ActFn, env_id: str, *args, **kwargs) -> np.ndarray:
+    """``(n_agents, episodes)`` float64: the undiscounted returns of ``evaluate_episodes`` (same arguments)."""
+    return evaluate_episodes(act_fn, env_id, *args, **kwargs).returns
 
 
 def actor_act_fn(actor, deterministic: bool = True, seed: int = 0, obs_transform=None) -> ActFn:
@@ -222,5 +240,5 @@ def actor_act_fn(actor, deterministic: bool = True, seed: int = 0, obs_transform
     return act
 
 
-__all__ = ["ActFn", "LockstepEnvs", "actor_act_fn", "episode_seeds", "evaluate_policy", "make_env",
-           "resolve_env_id"]
+__all__ = ["ActFn", "Episodes", "LockstepEnvs", "actor_act_fn", "episode_seeds", "evaluate_episodes", "evaluate_policy",
+           "make_env", "resolve_env_id"]

@@ -5,7 +5,8 @@ A run directory holds:
 - ``config.json``: ``{"config": Config.to_dict(), "meta": {...}}``; ``meta`` has the code's git
   commit and dirty flag, package versions, the dataset's hash and provenance, the evaluation task.
 - ``evals.csv``: one row per evaluation: step, wall_s, return_mean, score (D4RL-normalized, with
-  D4RL's reference returns), return_0 .. return_{E-1}.
+  D4RL's reference returns), return_0 .. return_{E-1}, and length_0 .. length_{E-1} (each episode's
+  steps: below the time limit where the task ended it, a fall; runs trained before session 26 have none).
 - ``metrics.csv``: the agent's metrics every ``log_every`` steps, the Section-4 diagnostics on
   their own rows (``diagnostics`` = 1).
 - ``done.json``: written last; ``status`` is ``done`` or ``diverged``, with the run's score,

@@ -28,7 +28,7 @@ from znsac.agents import Batch, make_agent, merge_states, split_state
 from znsac.config import Config
 from znsac.equations import iql_reward_scale, normalize_states, state_stats, trajectory_returns
 from znsac.errors import ConfigError, DataError, RunError
-from znsac.evaluate import evaluate_policy
+from znsac.evaluate import Episodes, evaluate_episodes
 from znsac.networks import make_generators
 from znsac.scores import d4rl_normalized_score
 
@@ -288,8 +288,9 @@ class Sampler:
 # --------------------------------------------------------------------------- evaluation
 
 
-def evaluate_agents(agent, datas: Sequence[TrainingData], seeds: Sequence[int], episodes: int) -> np.ndarray:
-    """Returns ``(K, episodes)`` of deterministic-policy evaluation returns, one batched act per step."""
+def evaluate_agents(agent, datas: Sequence[TrainingData], seeds: Sequence[int], episodes: int) -> Episodes:
+    """The deterministic policies' evaluation episodes, ``(K, episodes)`` returns and lengths, one batched act
+    per step."""
 
     device = datas[0].obs.device
     mean = torch.stack([d.mean for d in datas]).unsqueeze(1)
@@ -300,9 +301,9 @@ def evaluate_agents(agent, datas: Sequence[TrainingData], seeds: Sequence[int], 
         o = torch.as_tensor(obs, dtype=torch.float32, device=device)
         return agent.act(normalize_states(o, mean, std, eps), deterministic=True).cpu().numpy()
 
-    return evaluate_policy(act_fn, datas[0].env_id, episodes=episodes,
-                           seed=[int(s) + EVAL_SEED_OFFSET for s in seeds], n_agents=len(seeds),
-                           env_kwargs=datas[0].env_kwargs)
+    return evaluate_episodes(act_fn, datas[0].env_id, episodes=episodes,
+                             seed=[int(s) + EVAL_SEED_OFFSET for s in seeds], n_agents=len(seeds),
+                             env_kwargs=datas[0].env_kwargs)
 
 
 # --------------------------------------------------------------------------- one run's record
@@ -525,14 +526,15 @@ def _train_group(runs: list[_Run], datas: list[TrainingData], start: int, device
                         r.metrics.append(row)
             if evaluate:
                 live = [k for k in range(k_runs) if active[k]]
-                rets = evaluate_agents(agent, datas, seeds, cfg.eval_episodes)
+                episodes = evaluate_agents(agent, datas, seeds, cfg.eval_episodes)
 
                 for k in live:
                     r = runs[k]
-                    ret = rets[k]
+                    ret = episodes.returns[k]
                     row = {"step": step, "wall_s": round(wall(r), 3), "return_mean": float(ret.mean()),
                            "score": float(np.mean(d4rl_normalized_score(datas[k].env, ret)))}
                     row.update({f"return_{i}": float(x) for i, x in enumerate(ret)})
+                    row.update({f"length_{i}": int(n) for i, n in enumerate(episodes.lengths[k])})
                     r.evals.append(row)
                     r.write_tables()
                 if bar is not None:
