@@ -95,6 +95,18 @@ class TestTable1:
         t = results.table1(results.load_runs(tmp_path))
         assert t["diverged"].iloc[0] == 1 and t["n_seeds"].iloc[0] == 2
 
+    def test_mean_episode_length_where_the_evals_have_lengths(self, tmp_path):
+        make_run(tmp_path, "old", "td3_bc", "hopper-medium", 0, [1.0])  # trained before lengths were recorded
+        new = make_run(tmp_path, "new", "td3_bc", "hopper-medium", 1, [1.0, 2.0])
+        rows = [{"step": 5000 * (i + 1), "wall_s": 0.0, "return_mean": 1.0, "score": s, "return_0": 1.0,
+                 "return_1": 1.0, "length_0": 1000, "length_1": n}
+                for i, (s, n) in enumerate([(1.0, 1000), (2.0, 250)])]
+        results.atomic_write_text(new / results.EVALS_FILE, results.rows_to_csv(rows))
+        ev = results.load_runs(tmp_path).set_index(["run", "step"])["length_mean"]
+        assert ev[str(new), 5000] == 1000.0 and ev[str(new), 10000] == 625.0  # (1000 + 250) / 2: one fell
+        assert math.isnan(ev[str(tmp_path / "old"), 5000])
+        assert "length_mean" in results.load_runs(tmp_path / "none").columns
+
     def test_finished_only(self, tmp_path):
         make_run(tmp_path, "a", "sac_bc", "hopper-medium", 0, [1.0], status=None)
         assert results.load_runs(tmp_path, finished_only=True).empty

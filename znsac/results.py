@@ -259,7 +259,9 @@ def load_runs(roots, *, finished_only: bool = False) -> pd.DataFrame:
     """All evaluations of the runs under ``roots`` as one tidy DataFrame.
 
     One row per (run, evaluation) with columns run, algo, dataset, env, seed, rho,
-    q_normalization, steps (the run's budget), status, step, score, return_mean, wall_s.
+    q_normalization, steps (the run's budget), status, step, score, return_mean, wall_s, and
+    length_mean (the evaluation's mean episode length in steps; NaN for a run whose evals.csv has no
+    ``length_i`` columns, one trained before session 26).
     """
     frames = []
     for path in find_runs(roots):
@@ -267,9 +269,12 @@ def load_runs(roots, *, finished_only: bool = False) -> pd.DataFrame:
         if finished_only and rec.done is None:
             continue
         if rec.evals.empty:  # e.g. diverged before its first evaluation: kept, with no score
-            ev = pd.DataFrame({"step": [np.nan], "score": [np.nan], "return_mean": [np.nan], "wall_s": [np.nan]})
+            ev = pd.DataFrame({"step": [np.nan], "score": [np.nan], "return_mean": [np.nan], "wall_s": [np.nan],
+                               "length_mean": [np.nan]})
         else:
             ev = rec.evals[["step", "score", "return_mean", "wall_s"]].copy()
+            lengths = [c for c in rec.evals.columns if c.startswith("length_")]
+            ev["length_mean"] = rec.evals[lengths].mean(axis=1) if lengths else np.nan
         c = rec.config
         ev.insert(0, "run", str(path))
         for key in ("algo", "dataset", "seed", "rho", "q_normalization", "steps", "final_evals"):
@@ -279,7 +284,8 @@ def load_runs(roots, *, finished_only: bool = False) -> pd.DataFrame:
         frames.append(ev)
     if not frames:
         return pd.DataFrame(columns=["run", "algo", "dataset", "env", "seed", "rho", "q_normalization",
-                                     "steps", "final_evals", "status", "step", "score", "return_mean", "wall_s"])
+                                     "steps", "final_evals", "status", "step", "score", "return_mean", "wall_s",
+                                     "length_mean"])
     return pd.concat(frames, ignore_index=True)
 
 
