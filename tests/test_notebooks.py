@@ -477,6 +477,7 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
     assert ("as ρ goes 0 → 0.5 → 1 → 2.5, the critic's value of its own policy goes 261.0 → 291.0 → 311.0 → 361.0 "
             "while the score goes 90.0 → 72.0 → 52.0 → 40.0: the critics rank their policies in the reverse order of "
             "their scores; the BC term goes 0.018 → 0.019 → 0.020 → 0.022") in outputs
+    assert "As ρ goes 0 → 0.5 → 1 → 2.5, the critic's" in outputs  # printed on the page too
     written = pd.read_csv(tmp_path / "t.csv")
     assert sorted(zip(written["algo"], written["n_seeds"])) == [("sac_bc", 1), ("td3_bc", 3)]  # Table 1 keeps rho 2.5
 
