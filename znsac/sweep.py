@@ -1245,6 +1245,11 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
         + (f"; {resumed} runs resume from a checkpoint" if resumed else ""))
 
     engine = _LocalBackend(workers) if backend == "local" else _RayBackend(address, workers, log)
+
+    def left_to_other(name: str) -> None:  # a run another process holds: reported busy, never trained here
+        report.busy.append(name)
+        log(f"znsac sweep: {name}: held by another process; left to it")
+
     if until is not None:
         fixed_rates = rates
 
@@ -1253,8 +1258,7 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
             # this stack's other runs to start alone after them
             held = [r for r in group.runs if is_running(r.out)]
             for r in held:
-                report.busy.append(r.name)
-                log(f"znsac sweep: {r.name}: held by another process; left to it")
+                left_to_other(r.name)
             if held:
                 group = Group([r for r in group.runs if r not in held], attempt=group.attempt)
                 if not group.runs:
@@ -1309,8 +1313,7 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
                 elif status == "diverged":
                     report.diverged.append(name)
                 elif status == "busy":
-                    report.busy.append(name)
-                    log(f"znsac sweep: {name}: held by another process; left to it")
+                    left_to_other(name)
                     continue
                 elif group.attempt < TRIES:
                     log(f"znsac sweep: FAILED {name} (try {group.attempt} of {TRIES}): {o['error']}; retrying alone")
