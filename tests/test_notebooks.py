@@ -2,6 +2,7 @@
 their parameters and stored outputs, and the helpers of ``znsac.book`` they share."""
 
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -199,6 +200,37 @@ def test_weight_table_sets_the_z_scores_weight_beside_the_fixed_lambdas_per_data
     assert t[f"Q {zn}"].tolist() == pytest.approx([2.5 / 0.06, 250.0])
     assert book.weight_table(runs.evals(), runs.metrics(), sac, "TD3-BC").empty  # no runs of one side
     assert book.weight_table(runs.evals().iloc[:0], runs.metrics(), sac, zn).empty
+
+
+def test_critic_runaway_measures_q_in_the_datas_discounted_reward_scale(tmp_path):
+    # the data earn 1000 per episode of 1000 steps: r_bar = 1, and |r_bar| / (1 - 0.99) = 100
+    data = {"return_mean": 1000.0, "episodes": 10, "samples": 10_000}
+    fake_run(tmp_path, "td3_bc", "hopper-medium", 0, 1000, [1.0], dataset_meta=data, metrics={"q_mean": 250.0})
+    fake_run(tmp_path, "td3_bc", "hopper-medium", 1, 1000, [1.0], dataset_meta=data, metrics={"q_mean": -5000.0})
+    fake_run(tmp_path, "sac_bc", "hopper-medium", 0, 1000, [1.0], dataset_meta=data,
+             metrics={"q_mean": 2000.0, "alpha": 40.0})
+    fake_run(tmp_path, "td3_bc", "hopper-random", 0, 1000, [1.0],  # r_bar = -0.05: its size counts
+             dataset_meta={"return_mean": -50.0, "episodes": 10, "samples": 10_000}, metrics={"q_mean": 10.0})
+    fake_run(tmp_path, "td3_bc", "hopper-expert", 0, 1000, [1.0], metrics={"q_mean": 1e9})  # no returns: no ratio
+    iql = fake_run(tmp_path, "iql", "hopper-medium", 0, 1000, [1.0], rho=1.0, dataset_meta=data, metrics={"q_mean": 250.0})
+    stored = json.loads((iql / results.CONFIG_FILE).read_text())
+    stored["meta"]["dataset"]["reward_scale"] = 4.0  # IQL's critic learns rewards 4 times larger: r_bar = 4
+    results.atomic_write_json(iql / results.CONFIG_FILE, stored)
+    runs = book.Runs("study", book.find_study_runs(tmp_path, [("td3_bc", "mean_abs"), ("sac_bc", "mean_abs"),
+                                                               ("iql", "none")]))
+    t = book.critic_runaway(runs.metrics()).set_index(["algo", "dataset_name", "seed"])
+    ratio = {k: v for k, v in t["q_ratio"].items() if math.isfinite(v)}
+    assert ratio == pytest.approx({("td3_bc", "znsac-hopper-medium-v5", 0): 2.5, ("td3_bc", "znsac-hopper-medium-v5", 1): 50.0,
+                                   ("sac_bc", "znsac-hopper-medium-v5", 0): 20.0, ("td3_bc", "znsac-hopper-random-v5", 0): 2.0,
+                                   ("iql", "znsac-hopper-medium-v5", 0): 0.625})
+    assert sorted(k[:2] + (k[2],) for k, v in t["ran_away"].items() if v) == [
+        ("sac_bc", "znsac-hopper-medium-v5", 0), ("td3_bc", "znsac-hopper-medium-v5", 1)]
+    assert not t.loc[("td3_bc", "znsac-hopper-expert-v5", 0), "ran_away"]  # 1e9, but nothing to measure it by
+    assert t.loc[("sac_bc", "znsac-hopper-medium-v5", 0), "alpha"] == 40.0
+    assert math.isnan(t.loc[("td3_bc", "znsac-hopper-medium-v5", 0), "alpha"])
+    assert book.critic_runaway(runs.metrics(), ratio=60.0)["ran_away"].sum() == 0  # the threshold is a parameter
+    assert book.critic_runaway(runs.metrics().iloc[:0]).empty
+    assert math.isnan(book.reward_per_step({}))  # no metadata
 
 
 def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5, precision="fp32", dataset_meta=None, metrics=None):
@@ -452,6 +484,7 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
     and the verdict "behaviour cloning beats TD3-BC" is computed from them (here BC is 50 points higher).
     The grid rho_ant's runs (TD3-BC at rho 0.5 and 1) make the score against rho, 0 to 2.5, with its verdicts."""
     logged = lambda q, mse: {"q_pi_mean": q, "bc_mse": mse}  # noqa: E731 -- the critic's value rises with rho
+    ant_expert = {"return_mean": 3500.0, "episodes": 10, "samples": 10_000}  # r_bar = 3.5
     for seed in (0, 1, 2):
         fake_run(tmp_path / "bc_reference", "td3_bc", "ant-expert", seed, 1000, [88.0 + seed, 90.0 + seed], rho=0.0,
                  metrics=logged(260.0 + seed, 0.018))
@@ -460,8 +493,10 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
         fake_run(tmp_path / "rho_ant", "td3_bc", "ant-expert", seed, 1000, [50.0 + seed, 52.0 + seed], rho=1.0,
                  metrics=logged(310.0 + seed, 0.02))
         fake_run(tmp_path / "table1", "td3_bc", "ant-expert", seed, 1000, [38.0 + seed, 40.0 + seed],
-                 metrics=logged(360.0 + seed, 0.022))
-    fake_run(tmp_path / "table1", "sac_bc", "ant-expert", 0, 1000, [30.0, 32.0])
+                 metrics=logged(360.0 + seed, 0.022) | {"q_mean": 360.0 + seed}, dataset_meta=ant_expert)
+    # SAC-BC's critic ran away: 50,000 against |r_bar| / (1 - 0.99) = 350
+    fake_run(tmp_path / "table1", "sac_bc", "ant-expert", 0, 1000, [30.0, 32.0], dataset_meta=ant_expert,
+             metrics={"q_mean": 50_000.0, "alpha": 80.0})
     out = tmp_path / "table1.ipynb"
     papermill.execute_notebook(str(REPO / "notebooks" / "table1.ipynb"), str(out),
                                parameters={"results_dir": str(tmp_path), "table_csv": str(tmp_path / "t.csv")},
@@ -478,6 +513,10 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
             "while the score goes 90.0 → 72.0 → 52.0 → 40.0: the critics rank their policies in the reverse order of "
             "their scores; the BC term goes 0.018 → 0.019 → 0.020 → 0.022") in outputs
     assert "As ρ goes 0 → 0.5 → 1 → 2.5, the critic's" in outputs  # printed on the page too
+    assert ("the critic ran away (its final mean Q over 10 times |r̄|/(1−γ)) in 1 of 4 runs with that ratio "
+            "(SAC-BC 1 of 1, TD3-BC 0 of 3): SAC-BC on znsac-ant-expert-v5 (1 of 1 seeds, score 31.0). Among the runs "
+            "below the threshold the largest ratio is 1.03; among those above it the smallest is 143") in outputs
+    assert "in 1 of the 2 lower cells at least one seed's critic ran away" in outputs  # ant-expert's two paper cells
     written = pd.read_csv(tmp_path / "t.csv")
     assert sorted(zip(written["algo"], written["n_seeds"])) == [("sac_bc", 1), ("td3_bc", 3)]  # Table 1 keeps rho 2.5
 

@@ -417,7 +417,8 @@ class Runs:
 
     def metrics(self) -> pd.DataFrame:
         """Every metrics.csv row of every run, with run, algo, q_normalization, variant, dataset_name,
-        env, seed, rho, steps (the run's budget); ``step`` is the training step of the row."""
+        env, seed, rho, gamma (the run's discount), reward_per_step (its data's, ``reward_per_step``), budget
+        (the run's step budget); ``step`` is the training step of the row."""
         frames = []
         for rec in self.records:
             m = rec.metrics.copy()
@@ -427,12 +428,14 @@ class Runs:
             m.insert(0, "run", str(rec.path))
             for key in ("algo", "dataset", "seed", "rho", "q_normalization"):
                 m[key] = c[key]
+            m["gamma"] = c.get("gamma", Config().gamma)
+            m["reward_per_step"] = reward_per_step(rec.meta)
             m["budget"] = c["steps"]
             m["env"] = rec.meta.get("env")
             frames.append(m)
         if not frames:
             return pd.DataFrame(columns=["run", "step", "algo", "dataset", "seed", "rho", "q_normalization",
-                                         "budget", "env", "variant", "dataset_name"])
+                                         "gamma", "reward_per_step", "budget", "env", "variant", "dataset_name"])
         return _annotate(pd.concat(frames, ignore_index=True))
 
     def describe(self) -> str:
@@ -587,6 +590,57 @@ def final_metric(metrics: pd.DataFrame, column: str, fraction: float = 0.1, *, f
                      "seed": int(head["seed"]),
                      column: float((m[column].head(n) if first else m[column].tail(n)).mean())})
     return pd.DataFrame(rows)
+
+
+#: ``critic_runaway``: a run's critic "ran away" when its mean Q at the data's actions, over the final 10%
+#: of its logged steps, is more than this many times the data's discounted reward scale
+#: :math:`|\bar r| / (1 - \gamma)`. A chosen threshold, not a bound (a critic may rightly value a policy
+#: above its data's mean reward); the Table 1 page reports the gap around it in the records.
+RUNAWAY_RATIO = 10.0
+
+
+def reward_per_step(meta: dict) -> float:
+    r"""The mean reward per transition :math:`\bar r` of the data a run trained on, in the units its critic
+    learned (times the reward scale of ``reward_normalization``, e.g. IQL's), from its record's ``meta``
+    (``config.json``): ``return_mean * episodes / samples * reward_scale`` of its dataset's metadata. Exact
+    for our datasets, which hold complete episodes only (``znsac.generate``); NaN where the metadata lacks
+    them (D4RL's files)."""
+    d = meta.get("dataset", {})
+    m = d.get("metadata", {})
+    try:
+        return float(m["return_mean"]) * float(m["episodes"]) / float(m["samples"]) * float(d.get("reward_scale", 1.0))
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        return float("nan")
+
+
+def critic_runaway(metrics: pd.DataFrame, fraction: float = 0.1, ratio: float = RUNAWAY_RATIO) -> pd.DataFrame:
+    r"""Per run of ``metrics`` (``Runs.metrics``) that logged ``q_mean``: whether its critic ran away.
+
+    Columns: run, algo, q_normalization, variant, dataset_name, rho, seed; ``q_mean`` and ``alpha`` (the
+    temperature; NaN for an algorithm without one), each the mean over the run's final ``fraction`` of logged
+    rows (``final_metric``); ``reward_per_step`` (:math:`\bar r`) and ``gamma``, the run's (columns of
+    ``Runs.metrics``);
+    ``q_ratio`` :math:`= |\bar Q|\,(1 - \gamma) / |\bar r|`, the critic's size in units of the data's
+    discounted reward scale; ``ran_away``: ``q_ratio > ratio`` (False where the ratio is NaN, e.g. on a dataset
+    whose metadata lacks the data's returns).
+
+    The scale is the discounted value of earning the data's mean reward forever. For the SAC family the critic
+    also bootstraps the entropy term :math:`-\alpha \log\pi` (eq 10), so ``alpha`` is shown beside it."""
+    cols = ["run", "algo", "q_normalization", "variant", "dataset_name", "rho", "seed", "q_mean", "alpha",
+            "reward_per_step", "gamma", "q_ratio", "ran_away"]
+    if metrics.empty or "q_mean" not in metrics or metrics["q_mean"].isna().all():
+        return pd.DataFrame(columns=cols)
+    out = final_metric(metrics, "q_mean", fraction)
+    if "alpha" in metrics and metrics["alpha"].notna().any():
+        out = out.merge(final_metric(metrics, "alpha", fraction)[["run", "alpha"]], on="run", how="left")
+    else:
+        out["alpha"] = np.nan
+    for col in ("gamma", "reward_per_step"):
+        per_run = metrics.groupby("run")[col].first() if col in metrics else pd.Series(dtype=float)
+        out[col] = out["run"].map(per_run).astype(float)
+    out["q_ratio"] = out["q_mean"].abs() * (1.0 - out["gamma"]) / out["reward_per_step"].abs()
+    out["ran_away"] = out["q_ratio"] > ratio
+    return out[cols]
 
 
 def run_scores(evals: pd.DataFrame) -> pd.DataFrame:
