@@ -521,6 +521,26 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
     assert sorted(zip(written["algo"], written["n_seeds"])) == [("sac_bc", 1), ("td3_bc", 3)]  # Table 1 keeps rho 2.5
 
 
+@pytest.mark.slow
+def test_rho_sweep_says_beside_its_verdict_where_the_critic_ran_away(tmp_path):
+    """SAC-BC at rho 0.5 and 2.5 on hopper-medium; at 0.5 two of three critics ran away (Q of 1e6 against the
+    data's |r_bar| / (1 - 0.99) = 300), and the score at 2.5 is 10 points higher."""
+    data = {"return_mean": 3000.0, "episodes": 10, "samples": 10_000}  # r_bar = 3
+    for seed, q_low in enumerate((1e6, 2e6, 250.0)):
+        fake_run(tmp_path, "sac_bc", "hopper-medium", seed, 1000, [20.0 + seed, 20.0 + seed], rho=0.5,
+                 dataset_meta=data, metrics={"q_mean": q_low, "alpha": 5.0, "bc_mse": 0.1, "rl_weight": 0.01})
+        fake_run(tmp_path, "sac_bc", "hopper-medium", seed, 1000, [30.0 + seed, 30.0 + seed], rho=2.5,
+                 dataset_meta=data, metrics={"q_mean": 150.0, "alpha": 0.4, "bc_mse": 0.06, "rl_weight": 0.02})
+    out = tmp_path / "rho_sweep.ipynb"
+    papermill.execute_notebook(str(REPO / "notebooks" / "rho_sweep.ipynb"), str(out),
+                               parameters={"results_dir": str(tmp_path), "dataset": "hopper-medium"},
+                               kernel_name="python3", progress_bar=False, cwd=str(REPO))
+    outputs = json.dumps([c.outputs for c in nbformat.read(out, 4).cells if c.cell_type == "code"], ensure_ascii=False)
+    assert ("SAC-BC, final mean Q at ρ = 0.5 against 2.5: znsac-hopper-medium-v5 1e+06 (ran away: 2 of 3) against "
+            "150 (ran away: 0 of 3)") in outputs
+    assert "SAC-BC, ρ = 2.5 against 0.5: supported: +10.0" in outputs
+
+
 def test_behaviour_table_and_curves(tmp_path):
     folder = tmp_path / "hopper"
     folder.mkdir()
