@@ -233,10 +233,20 @@ def test_critic_runaway_measures_q_in_the_datas_discounted_reward_scale(tmp_path
     assert math.isnan(book.reward_per_step({}))  # no metadata
 
 
-def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5, precision="fp32", dataset_meta=None, metrics=None):
+def executed_outputs(name: str, tmp_path, **parameters) -> str:
+    """Every code cell's outputs of ``notebooks/<name>.ipynb`` run by papermill with ``parameters``, as one JSON text."""
+    out = tmp_path / f"{name}.ipynb"
+    papermill.execute_notebook(str(REPO / "notebooks" / f"{name}.ipynb"), str(out), parameters=parameters,
+                               kernel_name="python3", progress_bar=False, cwd=str(REPO))
+    return json.dumps([c.outputs for c in nbformat.read(out, 4).cells if c.cell_type == "code"], ensure_ascii=False)
+
+
+def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5, precision="fp32", dataset_meta=None, metrics=None,
+             q_normalization=None):
     """A finished run's records: its config, one evaluation per score and, with ``metrics`` (a column -> value
-    dict), ten metrics.csv rows of those values."""
-    cfg = Config(algo=algo, dataset=dataset, seed=seed, steps=steps, final_evals=2, rho=rho, precision=precision)
+    dict), ten metrics.csv rows of those values; ``q_normalization`` other than the algorithm's own."""
+    cfg = Config(algo=algo, dataset=dataset, seed=seed, steps=steps, final_evals=2, rho=rho, precision=precision,
+                 **({"q_normalization": q_normalization} if q_normalization else {}))
     run = root / book.run_dir_name(cfg)
     run.mkdir(parents=True)
     meta = {"env": "hopper"} | ({"dataset": {"metadata": dataset_meta}} if dataset_meta else {})
@@ -497,11 +507,7 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
     # SAC-BC's critic ran away: 50,000 against |r_bar| / (1 - 0.99) = 350
     fake_run(tmp_path / "table1", "sac_bc", "ant-expert", 0, 1000, [30.0, 32.0], dataset_meta=ant_expert,
              metrics={"q_mean": 50_000.0, "alpha": 80.0})
-    out = tmp_path / "table1.ipynb"
-    papermill.execute_notebook(str(REPO / "notebooks" / "table1.ipynb"), str(out),
-                               parameters={"results_dir": str(tmp_path), "table_csv": str(tmp_path / "t.csv")},
-                               kernel_name="python3", progress_bar=False, cwd=str(REPO))
-    outputs = json.dumps([c.outputs for c in nbformat.read(out, 4).cells if c.cell_type == "code"], ensure_ascii=False)
+    outputs = executed_outputs("table1", tmp_path, results_dir=str(tmp_path), table_csv=str(tmp_path / "t.csv"))
     assert "no runs of the grid bc_reference" not in outputs
     assert "BC (TD3-BC, ρ = 0)" in outputs and "90.0 [89.0, 91.0] (3)" in outputs  # BC's cell, its 3 seeds
     assert "supported: +50.0" in outputs  # BC − TD3-BC over the one dataset
@@ -531,14 +537,36 @@ def test_rho_sweep_says_beside_its_verdict_where_the_critic_ran_away(tmp_path):
                  dataset_meta=data, metrics={"q_mean": q_low, "alpha": 5.0, "bc_mse": 0.1, "rl_weight": 0.01})
         fake_run(tmp_path, "sac_bc", "hopper-medium", seed, 1000, [30.0 + seed, 30.0 + seed], rho=2.5,
                  dataset_meta=data, metrics={"q_mean": 150.0, "alpha": 0.4, "bc_mse": 0.06, "rl_weight": 0.02})
-    out = tmp_path / "rho_sweep.ipynb"
-    papermill.execute_notebook(str(REPO / "notebooks" / "rho_sweep.ipynb"), str(out),
-                               parameters={"results_dir": str(tmp_path), "dataset": "hopper-medium"},
-                               kernel_name="python3", progress_bar=False, cwd=str(REPO))
-    outputs = json.dumps([c.outputs for c in nbformat.read(out, 4).cells if c.cell_type == "code"], ensure_ascii=False)
+    outputs = executed_outputs("rho_sweep", tmp_path, results_dir=str(tmp_path), dataset="hopper-medium")
     assert ("SAC-BC, final mean Q at ρ = 0.5 against 2.5: znsac-hopper-medium-v5 1e+06 (ran away: 2 of 3) against "
             "150 (ran away: 0 of 3)") in outputs
     assert "SAC-BC, ρ = 2.5 against 0.5: supported: +10.0" in outputs
+
+
+@pytest.mark.slow
+def test_ablation_counts_the_critics_that_ran_away_without_the_tuned_temperature(tmp_path):
+    """On hopper-medium (|r_bar| / (1 - 0.99) = 300): ZNSAC-BC's critic runs away (Q 1e6) in 1 of 3 seeds with the
+    temperature tuned, in none with it held at 0.2, and TD3-BC + z-score's, which has no temperature, in 2 of 3."""
+    data = {"return_mean": 3000.0, "episodes": 10, "samples": 10_000}
+    logged = lambda q, alpha=None: {"q_mean": q, "rl_weight": 0.01, "bc_mse": 0.1} | (  # noqa: E731
+        {"alpha": alpha} if alpha is not None else {})
+    for seed in (0, 1, 2):
+        fake_run(tmp_path / "ablation", "td3_bc", "hopper-medium", seed, 1000, [30.0, 30.0], dataset_meta=data,
+                 metrics=logged(150.0))
+        fake_run(tmp_path / "ablation", "sac_bc", "hopper-medium", seed, 1000, [28.0, 28.0], dataset_meta=data,
+                 metrics=logged(140.0, 0.4))
+        fake_run(tmp_path / "ablation", "td3_bc", "hopper-medium", seed, 1000, [5.0, 5.0], dataset_meta=data,
+                 metrics=logged(1e6 if seed < 2 else 200.0), q_normalization="zscore")
+        fake_run(tmp_path / "ablation", "znsac_bc", "hopper-medium", seed, 1000, [12.0, 12.0], dataset_meta=data,
+                 metrics=logged(1e6 if seed == 0 else 200.0, 50.0))
+        fixed = fake_run(tmp_path / "alpha_fixed", "znsac_bc", "hopper-medium", seed, 1000, [26.0, 26.0],
+                         dataset_meta=data, metrics=logged(250.0, 0.2))
+        cfg = json.loads((fixed / results.CONFIG_FILE).read_text())
+        cfg["config"].update(auto_alpha=False, alpha_init=0.2)
+        results.atomic_write_json(fixed / results.CONFIG_FILE, cfg)
+    outputs = executed_outputs("ablation", tmp_path, results_dir=str(tmp_path), dataset="hopper-medium")
+    assert ("on znsac-hopper-medium-v5, the critic ran away in 0 of 3 ZNSAC-BC seeds with α held at 0.2, against "
+            "1 of 3 with α tuned, and in 2 of 3 seeds of TD3-BC + z-score, which has no temperature") in outputs
 
 
 def test_behaviour_table_and_curves(tmp_path):
