@@ -242,9 +242,10 @@ def executed_outputs(name: str, tmp_path, **parameters) -> str:
 
 
 def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5, precision="fp32", dataset_meta=None, metrics=None,
-             q_normalization=None):
+             q_normalization=None, lengths=None):
     """A finished run's records: its config, one evaluation per score and, with ``metrics`` (a column -> value
-    dict), ten metrics.csv rows of those values; ``q_normalization`` other than the algorithm's own."""
+    dict), ten metrics.csv rows of those values; ``q_normalization`` other than the algorithm's own; ``lengths``:
+    the episode lengths every evaluation records (``length_i`` columns)."""
     cfg = Config(algo=algo, dataset=dataset, seed=seed, steps=steps, final_evals=2, rho=rho, precision=precision,
                  **({"q_normalization": q_normalization} if q_normalization else {}))
     run = root / book.run_dir_name(cfg)
@@ -252,7 +253,7 @@ def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5, precision="fp32"
     meta = {"env": "hopper"} | ({"dataset": {"metadata": dataset_meta}} if dataset_meta else {})
     results.atomic_write_json(run / results.CONFIG_FILE, {"config": cfg.to_dict(), "meta": meta})
     rows = [{"step": (i + 1) * steps // len(scores), "wall_s": float(i), "return_mean": 1.0, "score": s}
-            for i, s in enumerate(scores)]
+            | {f"length_{j}": n for j, n in enumerate(lengths or [])} for i, s in enumerate(scores)]
     results.atomic_write_text(run / results.EVALS_FILE, results.rows_to_csv(rows))
     if metrics:
         results.atomic_write_text(run / results.METRICS_FILE, results.rows_to_csv(
@@ -497,7 +498,7 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
     ant_expert = {"return_mean": 3500.0, "episodes": 10, "samples": 10_000}  # r_bar = 3.5
     for seed in (0, 1, 2):
         fake_run(tmp_path / "bc_reference", "td3_bc", "ant-expert", seed, 1000, [88.0 + seed, 90.0 + seed], rho=0.0,
-                 metrics=logged(260.0 + seed, 0.018))
+                 metrics=logged(260.0 + seed, 0.018), lengths=[1000, 250])  # one of two episodes falls
         fake_run(tmp_path / "rho_ant", "td3_bc", "ant-expert", seed, 1000, [70.0 + seed, 72.0 + seed], rho=0.5,
                  metrics=logged(290.0 + seed, 0.019))
         fake_run(tmp_path / "rho_ant", "td3_bc", "ant-expert", seed, 1000, [50.0 + seed, 52.0 + seed], rho=1.0,
@@ -523,6 +524,9 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
             "(SAC-BC 1 of 1, TD3-BC 0 of 3): SAC-BC on znsac-ant-expert-v5 (1 of 1 seeds, score 31.0). Among the runs "
             "below the threshold the largest ratio is 1.03; among those above it the smallest is 143") in outputs
     assert "in 1 of the 2 lower cells at least one seed's critic ran away" in outputs  # ant-expert's two paper cells
+    assert ("BC (TD3-BC, ρ = 0) on znsac-ant-expert-v5: 50% of the final evaluations' episodes fell (score 90.0, "
+            "3 runs)") in outputs  # the only runs with lengths
+    assert "3 of 3" in outputs and "625" in outputs  # its runs with lengths, its mean episode length
     written = pd.read_csv(tmp_path / "t.csv")
     assert sorted(zip(written["algo"], written["n_seeds"])) == [("sac_bc", 1), ("td3_bc", 3)]  # Table 1 keeps rho 2.5
 

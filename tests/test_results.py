@@ -105,7 +105,14 @@ class TestTable1:
         ev = results.load_runs(tmp_path).set_index(["run", "step"])["length_mean"]
         assert ev[str(new), 5000] == 1000.0 and ev[str(new), 10000] == 625.0  # (1000 + 250) / 2: one fell
         assert math.isnan(ev[str(tmp_path / "old"), 5000])
-        assert "length_mean" in results.load_runs(tmp_path / "none").columns
+        early = results.load_runs(tmp_path).set_index(["run", "step"])["ended_early"]
+        assert early[str(new), 5000] == 0.0 and early[str(new), 10000] == 0.5  # the 250-step episode ended early
+        assert math.isnan(early[str(tmp_path / "old"), 5000])
+        everything = results.load_runs(tmp_path)
+        new_evals = everything[everything["run"] == str(new)]
+        assert results.run_score(new_evals, 10, "ended_early") == 0.25  # over both evaluations
+        assert results.run_score(new_evals, 1, "length_mean") == 625.0
+        assert {"length_mean", "ended_early"} <= set(results.load_runs(tmp_path / "none").columns)
 
     def test_finished_only(self, tmp_path):
         make_run(tmp_path, "a", "sac_bc", "hopper-medium", 0, [1.0], status=None)

@@ -644,15 +644,19 @@ def critic_runaway(metrics: pd.DataFrame, fraction: float = 0.1, ratio: float = 
 
 
 def run_scores(evals: pd.DataFrame) -> pd.DataFrame:
-    """Per run, Table 1's statistic (``results.run_score`` with the run's own ``final_evals``)."""
+    """Per run, Table 1's statistic (``results.run_score`` with the run's own ``final_evals``), and over the same
+    final evaluations the mean of ``ended_early`` and ``length_mean`` (``results.load_runs``; NaN for a run
+    without episode lengths)."""
     rows = []
     for run, ev in evals.groupby("run", sort=True):
         first = ev.iloc[0]
+        n = int(first["final_evals"])
         rows.append({"run": run, "algo": first["algo"], "q_normalization": first["q_normalization"],
                      "variant": first["variant"], "dataset_name": first["dataset_name"], "env": first["env"],
                      "kind": first["kind"], "rho": float(first["rho"]), "seed": int(first["seed"]),
-                     "steps": int(first["steps"]), "final_evals": int(first["final_evals"]),
-                     "score": results.run_score(ev, int(first["final_evals"]))})
+                     "steps": int(first["steps"]), "final_evals": n, "score": results.run_score(ev, n)}
+                    | {col: results.run_score(ev, n, col) if col in ev else float("nan")
+                       for col in ("ended_early", "length_mean")})
     return pd.DataFrame(rows)
 
 

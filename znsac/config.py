@@ -9,6 +9,11 @@ from typing import Any
 
 from znsac.errors import ConfigError
 
+#: The longest evaluation episode, in steps: the time limit of the four tasks (``max_episode_steps`` of Hopper,
+#: HalfCheetah, Walker2d and Ant v5), which ``evaluate.evaluate_episodes`` counts. An evaluation episode that is
+#: shorter ended because the task terminated it: the hopper, walker or ant fell (HalfCheetah never terminates).
+EPISODE_STEPS = 1000
+
 #: Offline algorithms of the study (the paper's method, its RL-BC relatives and its baselines IQL
 #: and BCQ), and ``sac``: plain online SAC, the behaviour-policy trainer.
 ALGOS = ("td3_bc", "sac_bc", "znsac_bc", "sac", "iql", "bcq")

@@ -26,6 +26,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from znsac.config import EPISODE_STEPS
 from znsac.errors import ConfigError
 
 #: ``act_fn(obs (n_agents, episodes, obs_dim) float32) -> actions (n_agents, episodes, act_dim)``.
@@ -158,7 +159,7 @@ def evaluate_episodes(
     seed: int | Sequence[int] = 0,
     n_agents: int = 1,
     env_kwargs: dict[str, Any] | None = None,
-    max_steps: int = 1000,
+    max_steps: int = EPISODE_STEPS,
 ) -> Episodes:
     """Returns and lengths of ``episodes`` seeded episodes for each of ``n_agents`` policies.
 
@@ -173,7 +174,7 @@ def evaluate_episodes(
       seed: reset seeds, see ``episode_seeds``; the same at every call, so results reproduce.
       n_agents: number of stacked policies ``act_fn`` evaluates at once.
       env_kwargs: keyword arguments for ``gymnasium.make``.
-      max_steps: episode length limit (at most the task's own, 1000 for the four tasks).
+      max_steps: episode length limit (at most the task's own, ``config.EPISODE_STEPS`` for the four tasks).
 
     Returns:
       ``Episodes``: the return and length of each environment's first episode, ``(n_agents, episodes)``.

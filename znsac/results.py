@@ -37,6 +37,7 @@ from typing import Any, Iterable
 import numpy as np
 import pandas as pd
 
+from znsac.config import EPISODE_STEPS
 from znsac.errors import RunError
 
 CONFIG_FILE, EVALS_FILE, METRICS_FILE, DONE_FILE, CHECKPOINT_FILE = (
@@ -260,8 +261,9 @@ def load_runs(roots, *, finished_only: bool = False) -> pd.DataFrame:
 
     One row per (run, evaluation) with columns run, algo, dataset, env, seed, rho,
     q_normalization, steps (the run's budget), status, step, score, return_mean, wall_s, and
-    length_mean (the evaluation's mean episode length in steps; NaN for a run whose evals.csv has no
-    ``length_i`` columns, one trained before session 26).
+    length_mean (the evaluation's mean episode length in steps) and ended_early (the fraction of its episodes
+    shorter than ``config.EPISODE_STEPS``, which the task ended: a fall), both NaN for a run whose evals.csv has no
+    ``length_i`` columns, one trained before session 26.
     """
     frames = []
     for path in find_runs(roots):
@@ -270,11 +272,12 @@ def load_runs(roots, *, finished_only: bool = False) -> pd.DataFrame:
             continue
         if rec.evals.empty:  # e.g. diverged before its first evaluation: kept, with no score
             ev = pd.DataFrame({"step": [np.nan], "score": [np.nan], "return_mean": [np.nan], "wall_s": [np.nan],
-                               "length_mean": [np.nan]})
+                               "length_mean": [np.nan], "ended_early": [np.nan]})
         else:
             ev = rec.evals[["step", "score", "return_mean", "wall_s"]].copy()
             lengths = [c for c in rec.evals.columns if c.startswith("length_")]
             ev["length_mean"] = rec.evals[lengths].mean(axis=1) if lengths else np.nan
+            ev["ended_early"] = (rec.evals[lengths] < EPISODE_STEPS).mean(axis=1) if lengths else np.nan
         c = rec.config
         ev.insert(0, "run", str(path))
         for key in ("algo", "dataset", "seed", "rho", "q_normalization", "steps", "final_evals"):
@@ -285,21 +288,22 @@ def load_runs(roots, *, finished_only: bool = False) -> pd.DataFrame:
     if not frames:
         return pd.DataFrame(columns=["run", "algo", "dataset", "env", "seed", "rho", "q_normalization",
                                      "steps", "final_evals", "status", "step", "score", "return_mean", "wall_s",
-                                     "length_mean"])
+                                     "length_mean", "ended_early"])
     return pd.concat(frames, ignore_index=True)
 
 
 # --------------------------------------------------------------------------- Table 1's statistic
 
 
-def run_score(evals: pd.DataFrame, final_evals: int = 10) -> float:
-    """Mean ``score`` over a run's final ``final_evals`` evaluations (all of them if fewer)."""
+def run_score(evals: pd.DataFrame, final_evals: int = 10, column: str = "score") -> float:
+    """Mean ``column`` (Table 1's statistic for ``score``) over a run's final ``final_evals`` evaluations (all of
+    them if fewer); NaN where those evaluations have no value of it."""
     if evals is None or len(evals) == 0:
         return float("nan")
     evals = evals.dropna(subset=["step"])
     if len(evals) == 0:
         return float("nan")
-    return float(evals.sort_values("step")["score"].tail(final_evals).mean())
+    return float(evals.sort_values("step")[column].tail(final_evals).mean())
 
 
 def bootstrap_ci(values: np.ndarray, confidence: float = 0.95, n_boot: int = 10_000,
