@@ -263,7 +263,7 @@ def load_runs(roots, *, finished_only: bool = False) -> pd.DataFrame:
     q_normalization, steps (the run's budget), status, step, score, return_mean, wall_s, and
     length_mean (the evaluation's mean episode length in steps) and ended_early (the fraction of its episodes
     shorter than ``config.EPISODE_STEPS``, which the task ended: a fall), both NaN for a run whose evals.csv has no
-    ``length_i`` columns, one trained before session 26.
+    ``length_i`` columns, one trained before commit ``f039222``.
     """
     frames = []
     for path in find_runs(roots):
