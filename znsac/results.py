@@ -6,7 +6,7 @@ A run directory holds:
   commit and dirty flag, package versions, the dataset's hash and provenance, the evaluation task.
 - ``evals.csv``: one row per evaluation: step, wall_s, return_mean, score (D4RL-normalized, with
   D4RL's reference returns), return_0 .. return_{E-1}, and length_0 .. length_{E-1} (each episode's
-  steps: below the time limit where the task ended it, a fall; runs trained before session 26 have none).
+  steps: below the time limit where the task ended it, a fall; runs trained before commit ``f039222`` have none).
 - ``metrics.csv``: the agent's metrics every ``log_every`` steps, the Section-4 diagnostics on
   their own rows (``diagnostics`` = 1).
 - ``done.json``: written last; ``status`` is ``done`` or ``diverged``, with the run's score,
