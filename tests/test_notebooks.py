@@ -527,6 +527,7 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
     assert ("BC (TD3-BC, ρ = 0) on znsac-ant-expert-v5: 50% of the final evaluations' episodes fell (score 90.0, "
             "3 runs)") in outputs  # the only runs with lengths
     assert "3 of 3" in outputs and "625" in outputs  # its runs with lengths, its mean episode length
+    assert "the falls of 3" in outputs  # and the check cell recomputed each from its evals.csv
     written = pd.read_csv(tmp_path / "t.csv")
     assert sorted(zip(written["algo"], written["n_seeds"])) == [("sac_bc", 1), ("td3_bc", 3)]  # Table 1 keeps rho 2.5
 
