@@ -231,6 +231,8 @@ def test_critic_runaway_measures_q_in_the_datas_discounted_reward_scale(tmp_path
     assert book.critic_runaway(runs.metrics(), ratio=60.0)["ran_away"].sum() == 0  # the threshold is a parameter
     assert book.critic_runaway(runs.metrics().iloc[:0]).empty
     assert math.isnan(book.reward_per_step({}))  # no metadata
+    # a run that recorded its transitions' mean reward (any dataset, D4RL's too): that, times its scale
+    assert book.reward_per_step({"dataset": {"reward_mean": 0.5, "reward_scale": 4.0, "metadata": data}}) == 2.0
 
 
 def executed_outputs(name: str, tmp_path, **parameters) -> str:

@@ -162,6 +162,8 @@ def test_iql_rewards_scaled_by_return_range(hopper_random):
     expected = float(iql_reward_scale(trajectory_returns(*(torch.as_tensor(x) for x in (
         tr.rewards, tr.dones, tr.observations, tr.next_observations)))))
     assert plain.provenance["reward_scale"] == 1.0 and iql.provenance["reward_scale"] == expected != 1.0
+    # the mean reward of the transitions is recorded as stored, before the scale (book.reward_per_step applies it)
+    assert iql.provenance["reward_mean"] == plain.provenance["reward_mean"] == pytest.approx(float(tr.rewards.mean()))
     torch.testing.assert_close(iql.reward, plain.reward * expected)
 
 

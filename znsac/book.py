@@ -602,13 +602,16 @@ RUNAWAY_RATIO = 10.0
 def reward_per_step(meta: dict) -> float:
     r"""The mean reward per transition :math:`\bar r` of the data a run trained on, in the units its critic
     learned (times the reward scale of ``reward_normalization``, e.g. IQL's), from its record's ``meta``
-    (``config.json``): ``return_mean * episodes / samples * reward_scale`` of its dataset's metadata. Exact
-    for our datasets, which hold complete episodes only (``znsac.generate``); NaN where the metadata lacks
-    them (D4RL's files)."""
+    (``config.json``): the training transitions' ``reward_mean``, which ``train.load_training_data`` records on
+    any dataset (older runs have none), else ``return_mean * episodes / samples`` of our dataset's metadata
+    (exact: our datasets hold complete episodes only, ``znsac.generate``); NaN for an older run on a D4RL file,
+    whose metadata has neither."""
     d = meta.get("dataset", {})
     m = d.get("metadata", {})
     try:
-        return float(m["return_mean"]) * float(m["episodes"]) / float(m["samples"]) * float(d.get("reward_scale", 1.0))
+        mean = (float(d["reward_mean"]) if "reward_mean" in d
+                else float(m["return_mean"]) * float(m["episodes"]) / float(m["samples"]))
+        return mean * float(d.get("reward_scale", 1.0))
     except (KeyError, TypeError, ValueError, ZeroDivisionError):
         return float("nan")
 

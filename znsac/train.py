@@ -241,6 +241,7 @@ def load_training_data(config: Config, device: torch.device | str = "cpu") -> Tr
         "hash": data.array_hash(raw.arrays),
         "mode": config.data_mode,
         "transitions": int(len(tr.observations)),
+        "reward_mean": float(np.mean(tr.rewards, dtype=np.float64)),  # of the transitions, before reward_scale
         "source": getattr(_parse_or_none(path.name) or _parse_or_none(config.dataset), "source", "file"),
         "metadata": {k: (v if isinstance(v, (str, int, float, bool)) else str(v)) for k, v in raw.metadata.items()},
         "notes": list(raw.notes),
