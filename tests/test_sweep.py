@@ -307,6 +307,22 @@ def test_compute_left_uses_the_measured_speed_of_long_attempts(tmp_path):
     assert st.rate_source == "measured" and st.cpu_hours_left == pytest.approx(0.02 * 100_000 / 3600)
 
 
+def test_measured_rates_take_each_keys_latest_end_lines(tmp_path):
+    """More old end lines at 0.03 core-s per step than RECENT_END_LINES newer ones at 0.01 (the code got faster):
+    the median of all would be 0.03; the latest lines alone give 0.01."""
+    (run,) = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium", algos="sac_bc", seeds="0")
+    run.out.mkdir(parents=True)
+    results.atomic_write_json(run.out / results.CONFIG_FILE, {"config": run.config.to_dict()})
+    lines = [("2026-12-10", 0.03)] * (sweep.RECENT_END_LINES + 1) + [("2026-12-20", 0.01)] * sweep.RECENT_END_LINES
+    for day, rate in lines[::-1]:  # written out of order: the time decides, not the position
+        sweep._append_attempt(run.out, {"event": "end", "status": "done", "steps_trained": 100_000,
+                                        "core_s_per_step": rate, "time": f"{day}T00:00:00+0000"})
+    assert set(sweep.measured_rates(tmp_path).values()) == {0.01}
+    sweep._append_attempt(run.out, {"event": "end", "status": "done", "steps_trained": 100_000,
+                                    "core_s_per_step": 0.02, "time": "2026-12-21T00:00:00+0000"})
+    assert set(sweep.measured_rates(tmp_path).values()) == {0.01}  # one slow line among the latest: the median holds
+
+
 def test_an_attempt_records_a_preload_that_changes_its_numbers(tmp_path, monkeypatch):
     """study/mkl_intel_cpu.c, preloaded by the queue on an AMD CPU, changes MKL's sums: the attempt says so."""
     (run,) = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-random", algos="td3_bc", seeds="0")

@@ -401,6 +401,11 @@ DEFAULT_CORE_S_PER_STEP: dict[str, float] = {"td3_bc": 0.0058, "sac_bc": 0.0096,
 _FALLBACK_CORE_S_PER_STEP = 0.0060
 #: Attempts shorter than this are not a measure of speed (start-up and evaluations dominate them).
 MIN_MEASURED_STEPS = 5_000
+#: ``measured_rates`` takes each key's median over only its latest this many end lines (by their ``time``): the
+#: code got faster over the sessions, and old lines keep an estimate slow (on the AMD EPYC, SAC-BC singles on
+#: halfcheetah-medium-replay took 0.0201 core-s per step in session 22 and 0.0121 in session 27). A deadline's
+#: estimate that errs long leaves a core idle (session 27: the last 35 minutes of one core).
+RECENT_END_LINES = 12
 #: A deadline's allowance over the estimated time of a group (the machine's load varies; the
 #: measured speeds are medians).
 UNTIL_MARGIN = 1.2
@@ -495,7 +500,8 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
     """Median core-seconds per run-step of the finished attempts under ``roots``, by :class:`RateKey` (algo,
     hidden, depth, batch size, precision, class, task), from the attempt logs' ``end`` lines: the wall-clock time of the
     attempt's process over the run-steps it trained (each process has one core). Attempts of fewer
-    than ``MIN_MEASURED_STEPS`` steps are left out. Each end line counts under the pooled key and under the keys
+    than ``MIN_MEASURED_STEPS`` steps are left out, and each key takes its latest ``RECENT_END_LINES`` alone.
+    Each end line counts under the pooled key and under the keys
     that name its class (an end line's ``group_size``: single or stacked) and its dataset's task
     (``_rate_keys``); :func:`core_s_per_step` takes the most specific one measured. A SAC-BC or ZNSAC-BC run
     alone costs 1.3-1.5x a stacked one per run-step (the medians of sessions 10-22: SAC-BC on the AMD EPYC
@@ -540,7 +546,10 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
                 if rec.get("event") == "end" and rec.get("status") == "done" and rate and long_enough:
                     mine = rec.get("cpu") if cpu is not None else None  # without ``cpu``, one pool
                     for key in _rate_keys(config, rec.get("group_size")):
-                        by_cpu.setdefault(mine, {}).setdefault(key, []).append(float(rate))
+                        by_cpu.setdefault(mine, {}).setdefault(key, []).append((str(rec.get("time", "")), float(rate)))
+    # each key's latest RECENT_END_LINES (a line without a time counts as the oldest)
+    by_cpu = {c: {k: [r for _, r in sorted(v)[-RECENT_END_LINES:]] for k, v in keys.items()}
+              for c, keys in by_cpu.items()}
     med = statistics.median
 
     def estimate(c) -> tuple[dict[RateKey, float], bool]:
