@@ -402,9 +402,8 @@ _FALLBACK_CORE_S_PER_STEP = 0.0060
 #: Attempts shorter than this are not a measure of speed (start-up and evaluations dominate them).
 MIN_MEASURED_STEPS = 5_000
 #: ``measured_rates`` takes each key's median over only its latest this many end lines (by their ``time``): the
-#: code got faster over the sessions, and old lines keep an estimate slow (on the AMD EPYC, SAC-BC singles on
-#: halfcheetah-medium-replay took 0.0201 core-s per step in session 22 and 0.0121 in session 27). A deadline's
-#: estimate that errs long leaves a core idle (session 27: the last 35 minutes of one core).
+#: code got faster over the sessions, and the end lines of slower code keep an estimate long, which leaves a core
+#: idle before a deadline. (A key with a single old line stays as long: the window does not pool keys.)
 RECENT_END_LINES = 12
 #: A deadline's allowance over the estimated time of a group (the machine's load varies; the
 #: measured speeds are medians).
