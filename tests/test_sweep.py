@@ -323,6 +323,23 @@ def test_measured_rates_take_each_keys_latest_end_lines(tmp_path):
     assert set(sweep.measured_rates(tmp_path).values()) == {0.01}  # one slow line among the latest: the median holds
 
 
+def test_znsac_bc_is_timed_with_sac_bcs_end_lines(tmp_path):
+    """ZNSAC-BC is SAC-BC with another normalisation of the same networks' Q values: one old slow ZNSAC-BC line
+    does not decide its estimate alone, and a ZNSAC-BC run with no line of its own takes SAC-BC's measure."""
+    runs = sweep.expand("table1", "reduced", tmp_path, datasets="halfcheetah-medium-replay",
+                        algos="sac_bc,znsac_bc", seeds="0-2")
+    for run, rate in zip(runs, (0.012, 0.012, 0.012, 0.022)):  # three SAC-BC seeds, one ZNSAC-BC
+        run.out.mkdir(parents=True)
+        results.atomic_write_json(run.out / results.CONFIG_FILE, {"config": run.config.to_dict()})
+        sweep._append_attempt(run.out, {"event": "end", "status": "done", "steps_trained": 100_000,
+                                        "core_s_per_step": rate, "group_size": 1})
+    assert [r.config.algo for r in runs[2:4]] == ["sac_bc", "znsac_bc"]
+    rates = sweep.measured_rates(tmp_path)
+    assert {k.algo for k in rates} == {"sac_bc"}
+    for run in runs[3:]:  # ZNSAC-BC's: the median of the four lines, not its own 0.022
+        assert sweep.core_s_per_step(run.config, rates, group_size=1) == (0.012, "measured")
+
+
 def test_an_attempt_records_a_preload_that_changes_its_numbers(tmp_path, monkeypatch):
     """study/mkl_intel_cpu.c, preloaded by the queue on an AMD CPU, changes MKL's sums: the attempt says so."""
     (run,) = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-random", algos="td3_bc", seeds="0")

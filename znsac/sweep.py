@@ -442,7 +442,7 @@ def runs_that_fit(run_seconds: Callable[[int], Sequence[float]], n: int, left_s:
 
 
 class RateKey(NamedTuple):
-    """A key of ``measured_rates``: the run's model and precision, its class (``"single"``, one run in its
+    """A key of ``measured_rates``: the run's model (its algorithm as timed: ``RATE_ALGO``) and precision, its class (``"single"``, one run in its
     process, or ``"stacked"``) and its task (``hopper``, ``ant``, ...); ``None`` in the last two pools over
     them. A plain tuple of the same seven fields is the same key."""
 
@@ -464,10 +464,20 @@ class RateKey(NamedTuple):
         return self.stack_class is None and self.task is None
 
 
+#: Algorithms whose runs are timed under another's key: ZNSAC-BC is SAC-BC with the z-score of eq. (13) over a
+#: batch of Q values in place of eq. (10)'s mean |Q|, the same networks and updates, so one step costs the same
+#: (pooled medians on the AMD EPYC, session 27: 0.0145 s stacked SAC-BC, 0.0140 ZNSAC-BC). Apart, a key of one
+#: old end line held an estimate long: ZNSAC-BC's single on halfcheetah at 0.0222 (SAC-BC's singles there: 0.0163)
+#: deferred twelve rho-sweep runs, 35 minutes before a deadline, that took about 21 minutes each.
+RATE_ALGO: dict[str, str] = {"znsac_bc": "sac_bc"}
+
+
 def _rate_key(config: dict, group_size: int | None = None, task: str | None = None) -> RateKey:
     """The ``measured_rates`` key of a run like ``config``: of its class where ``group_size`` is given, of
-    ``task`` where it is. ``_rate_key(config)`` is the pooled key."""
-    return RateKey(config["algo"], config["hidden"], config["depth"], config["batch_size"],
+    ``task`` where it is. ``_rate_key(config)`` is the pooled key. Its algorithm is the one it is timed as
+    (``RATE_ALGO``)."""
+    algo = RATE_ALGO.get(config["algo"], config["algo"])
+    return RateKey(algo, config["hidden"], config["depth"], config["batch_size"],
                    config.get("precision", "fp32"), None if group_size is None else _STACK_CLASSES[group_size > 1],
                    task)
 
