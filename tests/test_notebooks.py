@@ -233,6 +233,12 @@ def test_critic_runaway_measures_q_in_the_datas_discounted_reward_scale(tmp_path
     assert math.isnan(book.reward_per_step({}))  # no metadata
     # a run that recorded its transitions' mean reward (any dataset, D4RL's too): that, times its scale
     assert book.reward_per_step({"dataset": {"reward_mean": 0.5, "reward_scale": 4.0, "metadata": data}}) == 2.0
+    # the tally counts the runs with a ratio, and names those without one
+    assert book.runaway_tally(t.loc["td3_bc"].reset_index()) == "1 of 3 (1 without a ratio)"  # hopper-expert's
+    assert book.runaway_tally(t.loc[["sac_bc"]]) == "1 of 1"
+    assert book.runaway_tally(t.iloc[:0]) == "0 of 0"
+    merged = pd.DataFrame({"run": ["a", "b"]}).merge(t.reset_index()[["run", "q_ratio", "ran_away"]], on="run", how="left")
+    assert book.runaway_tally(merged) == "0 of 0 (2 without a ratio)"  # merged in from the scores: NaN, not ran away
 
 
 def executed_outputs(name: str, tmp_path, **parameters) -> str:

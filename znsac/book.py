@@ -646,6 +646,15 @@ def critic_runaway(metrics: pd.DataFrame, fraction: float = 0.1, ratio: float = 
     return out[cols]
 
 
+def runaway_tally(frame: pd.DataFrame) -> str:
+    """"k of n": of ``frame``'s runs (rows with ``critic_runaway``'s ``q_ratio`` and ``ran_away``) that have a
+    ratio, how many ran away; with " (m without a ratio)" where m rows have none (NaN, e.g. a run that logged no
+    Q, or merged in from the scores). The one "k of n" of the book's pages."""
+    measured = frame["q_ratio"].notna()
+    text = f"{int(frame.loc[measured, 'ran_away'].eq(True).sum())} of {int(measured.sum())}"
+    return text + (f" ({int((~measured).sum())} without a ratio)" if not measured.all() else "")
+
+
 def run_scores(evals: pd.DataFrame) -> pd.DataFrame:
     """Per run, Table 1's statistic (``results.run_score`` with the run's own ``final_evals``), and over the same
     final evaluations the mean of ``ended_early`` and ``length_mean`` (``results.load_runs``; NaN for a run
