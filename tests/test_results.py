@@ -140,3 +140,18 @@ def test_stale_temp_files_of_a_killed_write_are_removed(tmp_path):
     assert results.remove_stale_temp_files(tmp_path) == [stale]
     assert not stale.exists() and keep.read_text() == "step,score\n"
     assert results.remove_stale_temp_files(tmp_path / "missing") == []
+
+
+def test_code_version_is_the_code_this_process_loaded(monkeypatch):
+    """A worker runs group after group with the modules it imported first: a commit made since (a merge while a
+    sweep runs) must not be recorded on its later runs. The first answer holds for the process."""
+    first = results.code_version()
+    assert set(first) == {"commit", "dirty"} and first["commit"]
+
+    def moved(*args, **kwargs):  # HEAD and the work tree have changed since: git now says otherwise
+        raise AssertionError("git read again")
+
+    monkeypatch.setattr(results.subprocess, "run", moved)
+    assert results.code_version() == first
+    results.code_version()["commit"] = "changed by a caller"
+    assert results.code_version() == first  # each caller gets its own copy

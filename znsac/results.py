@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import fcntl
+import functools
 import io
 import json
 import os
@@ -173,7 +174,15 @@ def _fmt(v):
 
 
 def code_version() -> dict[str, Any]:
-    """The git commit of the code and whether the work tree has uncommitted changes to it."""
+    """The git commit of the code and whether the work tree has uncommitted changes to it, as they were at this
+    process's first call: the code it loaded. A sweep's worker runs group after group with the modules it
+    imported for its first; read again at each run's start, a merge between two groups put the new commit on
+    runs of the old code (seen in session 27)."""
+    return dict(_code_version_at_load())
+
+
+@functools.cache
+def _code_version_at_load() -> dict[str, Any]:
     root = Path(__file__).resolve().parents[1]
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
