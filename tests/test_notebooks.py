@@ -4,6 +4,7 @@ their parameters and stored outputs, and the helpers of ``znsac.book`` they shar
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -239,6 +240,18 @@ def test_critic_runaway_measures_q_in_the_datas_discounted_reward_scale(tmp_path
     assert book.runaway_tally(t.iloc[:0]) == "0 of 0"
     merged = pd.DataFrame({"run": ["a", "b"]}).merge(t.reset_index()[["run", "q_ratio", "ran_away"]], on="run", how="left")
     assert book.runaway_tally(merged) == "0 of 0 (2 without a ratio)"  # merged in from the scores: NaN, not ran away
+
+
+def html_rows(outputs: str) -> list[list[str]]:
+    """The text of each cell, row by row, of every HTML table in ``executed_outputs``' text."""
+    rows = []
+    for cell in json.loads(outputs):
+        for out in cell:
+            html = out.get("data", {}).get("text/html", "")
+            html = "".join(html) if isinstance(html, list) else html
+            for row in re.findall(r"<tr[^>]*>(.*?)</tr>", html, re.S):
+                rows.append([re.sub(r"<[^>]+>", "", c).strip() for c in re.findall(r"<t[dh][^>]*>(.*?)</t[dh]>", row, re.S)])
+    return rows
 
 
 def executed_outputs(name: str, tmp_path, **parameters) -> str:
@@ -534,7 +547,8 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
     assert "in 1 of the 2 lower cells at least one seed's critic ran away" in outputs  # ant-expert's two paper cells
     assert ("BC (TD3-BC, ρ = 0) on znsac-ant-expert-v5: 50% of the final evaluations' episodes fell (score 90.0, "
             "3 runs)") in outputs  # the only runs with lengths
-    assert "3 of 3" in outputs and "625" in outputs  # its runs with lengths, its mean episode length
+    falls_row = ["znsac-ant-expert-v5", "BC (TD3-BC, ρ = 0)", "3 of 3", "90.0", "50%", "625"]  # (1000 + 250) / 2
+    assert any(row[-len(falls_row):] == falls_row for row in html_rows(outputs))  # the falls table's row
     assert "the falls of 3" in outputs  # and the check cell recomputed each from its evals.csv
     written = pd.read_csv(tmp_path / "t.csv")
     assert sorted(zip(written["algo"], written["n_seeds"])) == [("sac_bc", 1), ("td3_bc", 3)]  # Table 1 keeps rho 2.5
