@@ -464,9 +464,10 @@ class RateKey(NamedTuple):
         return self.stack_class is None and self.task is None
 
 
-#: Algorithms whose runs are timed under another's key: ZNSAC-BC is SAC-BC with the z-score of eq. (13) over a
-#: batch of Q values in place of eq. (10)'s mean |Q|, the same networks and updates, so one step costs the same
-#: (pooled medians on the AMD EPYC, session 27: 0.0145 s stacked SAC-BC, 0.0140 ZNSAC-BC). Apart, a key of one
+#: Algorithms whose runs are timed under another's key: ZNSAC-BC is SAC-BC with eq. (8)'s z-score of a batch's soft
+#: Q values in place of eq. (7)'s weight (rho over their mean magnitude), the same networks and updates, so one step
+#: costs the same (the stacked medians on the AMD EPYC in session 28, before the keys were pooled: SAC-BC 0.0145 s per
+#: run-step, ZNSAC-BC 0.0140). Apart, a key of one
 #: old end line held an estimate long: ZNSAC-BC's single on halfcheetah at 0.0222 (SAC-BC's singles there: 0.0163)
 #: deferred twelve rho-sweep runs, 35 minutes before a deadline, that took about 21 minutes each.
 RATE_ALGO: dict[str, str] = {"znsac_bc": "sac_bc"}
