@@ -263,12 +263,12 @@ def executed_outputs(name: str, tmp_path, **parameters) -> str:
 
 
 def fake_run(root, algo, dataset, seed, steps, scores, rho=2.5, precision="fp32", dataset_meta=None, metrics=None,
-             q_normalization=None, lengths=None):
+             q_normalization=None, lengths=None, settings=None):
     """A finished run's records: its config, one evaluation per score and, with ``metrics`` (a column -> value
     dict), ten metrics.csv rows of those values; ``q_normalization`` other than the algorithm's own; ``lengths``:
-    the episode lengths every evaluation records (``length_i`` columns)."""
+    the episode lengths every evaluation records (``length_i`` columns); ``settings``: other Config fields."""
     cfg = Config(algo=algo, dataset=dataset, seed=seed, steps=steps, final_evals=2, rho=rho, precision=precision,
-                 **({"q_normalization": q_normalization} if q_normalization else {}))
+                 **({"q_normalization": q_normalization} if q_normalization else {}), **(settings or {}))
     run = root / book.run_dir_name(cfg)
     run.mkdir(parents=True)
     meta = {"env": "hopper"} | ({"dataset": {"metadata": dataset_meta}} if dataset_meta else {})
@@ -526,6 +526,11 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
                  metrics=logged(310.0 + seed, 0.02))
         fake_run(tmp_path / "table1", "td3_bc", "ant-expert", seed, 1000, [38.0 + seed, 40.0 + seed],
                  metrics=logged(360.0 + seed, 0.022) | {"q_mean": 360.0 + seed}, dataset_meta=ant_expert)
+        # the grid ant_falls, 20 episodes an evaluation: behaviour cloning falls in 1 of 20, TD3-BC at 2.5 in 8 + seed
+        fake_run(tmp_path / "ant_falls", "td3_bc", "ant-expert", seed, 1000, [85.0, 85.0], rho=0.0,
+                 lengths=[1000] * 19 + [300], settings={"eval_episodes": 20})
+        fake_run(tmp_path / "ant_falls", "td3_bc", "ant-expert", seed, 1000, [35.0, 35.0],
+                 lengths=[1000] * (12 - seed) + [400] * (8 + seed), settings={"eval_episodes": 20})
     # SAC-BC's critic ran away: 50,000 against |r_bar| / (1 - 0.99) = 350
     fake_run(tmp_path / "table1", "sac_bc", "ant-expert", 0, 1000, [30.0, 32.0], dataset_meta=ant_expert,
              metrics={"q_mean": 50_000.0, "alpha": 80.0})
@@ -549,7 +554,14 @@ def test_table1_sets_behaviour_cloning_beside_the_rl_bc_agents_on_ant(tmp_path):
             "3 runs)") in outputs  # the only runs with lengths
     falls_row = ["znsac-ant-expert-v5", "BC (TD3-BC, ρ = 0)", "3 of 3", "90.0", "50%", "625"]  # (1000 + 250) / 2
     assert any(row[-len(falls_row):] == falls_row for row in html_rows(outputs))  # the falls table's row
-    assert "the falls of 3" in outputs  # and the check cell recomputed each from its evals.csv
+    # the grid ant_falls: its own rows (45% fell at 2.5: 8, 9 and 10 of 20), kept out of every other cell (BC's
+    # cell above has its 3 seeds, not 6), and the verdict on the share fallen, 45% - 5%
+    for arm, fell, length in (("BC (TD3-BC, ρ = 0), grid ant_falls", "5%", "965"),
+                              ("TD3-BC, ρ = 2.5, grid ant_falls", "45%", "730")):
+        row = ["znsac-ant-expert-v5", arm, "3 of 3", "85.0" if arm.startswith("BC") else "35.0", fell, length]
+        assert any(r[-len(row):] == row for r in html_rows(outputs)), row
+    assert "supported: +40.0" in outputs and "percentage points of the episodes" in outputs
+    assert "the falls of 9" in outputs  # 3 + the 6 of ant_falls: and the check cell recomputed each from its evals.csv
     written = pd.read_csv(tmp_path / "t.csv")
     assert sorted(zip(written["algo"], written["n_seeds"])) == [("sac_bc", 1), ("td3_bc", 3)]  # Table 1 keeps rho 2.5
 
@@ -670,6 +682,23 @@ def test_fixed_temperature_runs_stay_out_of_the_study_unless_asked_for(tmp_path)
     assert [r.path for r in book.find_study_runs(tmp_path, variant)] == [auto]
     asked = book.find_study_runs(tmp_path, variant, settings={"auto_alpha": False, "alpha_init": 0.2})
     assert [r.path for r in asked] == [fixed]
+
+
+def test_side_grid_runs_stay_out_of_the_study_and_other_protocols_do_not(tmp_path):
+    """A run at a value a side grid fixes (ant_falls' 20 evaluation episodes) is that study's, read only when asked
+    for; a run of one's own protocol (2 episodes, as the smoke budget's) is read as it is."""
+    from znsac import sweep
+
+    assert book.side_study_values() == {"auto_alpha": {False}, "alpha_init": {sweep.FIXED_ALPHA},
+                                        "eval_episodes": {sweep.ANT_FALLS_EPISODES}}
+    table1 = fake_run(tmp_path / "table1", "td3_bc", "ant-expert", 0, 1000, [40.0, 40.0])
+    falls = fake_run(tmp_path / "ant_falls", "td3_bc", "ant-expert", 1, 1000, [41.0, 41.0],
+                     settings={"eval_episodes": sweep.ANT_FALLS_EPISODES})
+    own = fake_run(tmp_path / "mine", "td3_bc", "ant-expert", 2, 1000, [42.0, 42.0], settings={"eval_episodes": 2})
+    variant = [("td3_bc", "mean_abs")]
+    assert sorted(r.path for r in book.find_study_runs(tmp_path, variant)) == sorted([table1, own])
+    asked = book.find_study_runs(tmp_path, variant, settings={"eval_episodes": sweep.ANT_FALLS_EPISODES})
+    assert [r.path for r in asked] == [falls]
 
 def test_precision_comparison_and_bf16_kept_out_of_the_study(tmp_path):
     for seed, s32, s16 in ((0, 50.0, 52.0), (1, 60.0, 58.0), (2, 40.0, 47.0)):

@@ -287,9 +287,24 @@ def _ensure_runs(configs, out_root: Path, look_in, quiet: bool, same_run) -> lis
     return records  # type: ignore[return-value]
 
 
-#: Config fields that side studies change (``znsac.sweep`` grid ``alpha_fixed``): a study number reads
-#: only runs at their defaults, unless a caller asks for other values.
-SIDE_STUDY_FIELDS = ("auto_alpha", "alpha_init")
+#: Config fields that side studies change (``znsac.sweep`` grids ``alpha_fixed``, the temperature, and
+#: ``ant_falls``, the evaluation episodes): a study number does not read runs at the values a side grid fixes
+#: (``side_study_values``), unless a caller asks for them.
+SIDE_STUDY_FIELDS = ("auto_alpha", "alpha_init", "eval_episodes")
+
+
+def side_study_values() -> dict[str, set]:
+    """Per field of ``SIDE_STUDY_FIELDS``, the values that the grids of ``znsac.sweep.GRIDS`` fix it at (their
+    ``fixed``): ``auto_alpha`` False and ``alpha_init`` 0.2 (``alpha_fixed``), ``eval_episodes`` 20
+    (``ant_falls``). A run at one of them belongs to that side study."""
+    from znsac import sweep
+
+    out: dict[str, set] = {}
+    for grid in sweep.GRIDS.values():
+        for name, value in grid.fixed:
+            if name in SIDE_STUDY_FIELDS:
+                out.setdefault(name, set()).add(value)
+    return out
 
 
 def _on_other_draw(config: dict, meta: dict, entries: dict) -> bool:
@@ -305,9 +320,10 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
                     precision: str | None = "study", settings: dict | None = None) -> list[results.RunRecord]:
     """The finished runs under ``results_dir`` of the given ``(algo, q_normalization)`` variants,
     on ``datasets`` (canonical names compared; None: any) at ``rhos`` (None: any), trained in
-    ``precision``, with ``settings`` (default: the Config defaults of ``SIDE_STUDY_FIELDS``, so that
-    the fixed-temperature runs stay out of Table 1). Where one variant, dataset and rho has runs of
-    several budgets, only the largest budget is kept.
+    ``precision``, with ``settings`` (fields and their values; a field of ``SIDE_STUDY_FIELDS`` that
+    ``settings`` does not name must not be at a side grid's value, ``side_study_values``, so that the
+    fixed-temperature runs and the ant-falls runs stay out of Table 1). Where one variant, dataset and rho
+    has runs of several budgets, only the largest budget is kept.
 
     ``precision``: ``"fp32"``, ``"bf16"``, None (any), or ``"study"`` (the default, what the study's
     pages read): every fp32 run, and a bf16 run only if its algorithm's bf16 side-by-side passes
@@ -326,7 +342,8 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
     if precision not in (None, "study", *PRECISIONS):
         raise ConfigError(f"precision: {precision!r} is not one of study, {', '.join(PRECISIONS)} or None")
     defaults = Config()
-    settings = {name: getattr(defaults, name) for name in SIDE_STUDY_FIELDS} | dict(settings or {})
+    settings = dict(settings or {})
+    side = {name: values for name, values in side_study_values().items() if name not in settings}
     want = {(canonical_algo(a, n), n) for a, n in variants}
     ds = None if datasets is None else {canonical_dataset(d) for d in datasets}
     entries = manifest_datasets(MANIFEST)
@@ -344,6 +361,8 @@ def find_study_runs(results_dir: str | os.PathLike, variants: Sequence[tuple[str
         if precision not in (None, "study") and run_precision(rec) != precision:
             continue
         if any(c.get(name, getattr(defaults, name)) != value for name, value in settings.items()):
+            continue
+        if any(c.get(name, getattr(defaults, name)) in values for name, values in side.items()):
             continue
         recs.append(rec)
     # one record per run: the grids share runs (znsac.sweep.same_run_elsewhere), and a run copied
@@ -1071,6 +1090,7 @@ STUDY_PARTS: tuple[tuple[str, str, tuple[str, ...] | None], ...] = (
     ("Side study: SAC-BC with a larger rho on halfcheetah-expert", "rho_expert_sac_bc", None),
     ("Side study: behaviour cloning (TD3-BC with rho = 0) on ant-expert and ant-medium-expert", "bc_reference", None),
     ("Side study: TD3-BC with a smaller rho on ant-expert", "rho_ant", None),
+    ("Side study: how often the ant falls, TD3-BC at rho 0 and 2.5 on ant-expert", "ant_falls", None),
 )
 
 

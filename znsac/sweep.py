@@ -169,6 +169,12 @@ RHO_ANT_DATASET = "ant-expert"
 #: The rho values of the rho_ant grid, TD3-BC's only: between behaviour cloning (0) and the paper's 2.5, the first
 #: two of the rho sweep's values. Does the score fall with rho from 0 on, or is there a rho above 0 that beats BC?
 RHO_ANT_RHOS = RHO_SWEEP_RHOS[:2]
+#: The rho values of the ant_falls grid, TD3-BC's only, on RHO_ANT_DATASET: behaviour cloning (0) and the paper's 2.5.
+ANT_FALLS_RHOS = (0.0, 2.5)
+#: The evaluation episodes of the ant_falls grid's runs: twice the study's 10, so that a run's final evaluations hold 200
+#: episodes to count the falls in; it also keeps them apart from Table 1's and bc_reference's runs of the same rho
+#: (``eval_episodes`` is one of the book's ``SIDE_STUDY_FIELDS``).
+ANT_FALLS_EPISODES = 20
 #: The temperature of the alpha_fixed grid: Spinning Up's SAC default (a fixed alpha = 0.2), of the order of
 #: the 0.42 at which SAC-BC's automatic tuning settles on our hopper-medium.
 FIXED_ALPHA = 0.2
@@ -206,6 +212,12 @@ GRIDS: dict[str, Grid] = {
                     f"{RHO_ANT_DATASET}, between behaviour cloning (rho = 0, grid bc_reference) and the paper's "
                     "rho = 2.5: how does the score fall as the RL term grows? (not in the paper)",
                     algos=("td3_bc",), datasets=(RHO_ANT_DATASET,), rhos=RHO_ANT_RHOS),
+    "ant_falls": Grid("ant_falls", f"TD3-BC at rho = 0 (behaviour cloning) and 2.5 on {RHO_ANT_DATASET}, "
+                      f"{ANT_FALLS_EPISODES} episodes an evaluation, each episode's length recorded: does the RL term "
+                      "make the ant fall? (not in the paper; the runs of bc_reference and Table 1 there predate the "
+                      "episode lengths)",
+                      algos=("td3_bc",), datasets=(RHO_ANT_DATASET,), rhos=ANT_FALLS_RHOS,
+                      fixed=(("eval_episodes", ANT_FALLS_EPISODES),)),
     "bf16_check": Grid("bf16_check", "every offline algorithm with bf16 autocast on the ablation's three datasets: "
                        "the side-by-side with Table 1's fp32 runs (same seeds) that bf16 must pass, algorithm by "
                        "algorithm, before it is used for that algorithm's study numbers (BCQ, whose step is its "
