@@ -720,9 +720,9 @@ def weight_table(evals: pd.DataFrame, metrics: pd.DataFrame, a: str, b: str, col
     return t.rename_axis("dataset").reset_index()[cols].sort_values(cols[3], ascending=False, ignore_index=True)
 
 
-def verdict_text(c: stats.Comparison) -> str:
+def verdict_text(c: stats.Comparison, unit: str = "points") -> str:
     """One line for a claim's verdict, as the chapters and the findings print it:
-    ``supported: +3.1 [1.2, 5.0] points, 3 datasets, 2 of 3 won``."""
+    ``supported: +3.1 [1.2, 5.0] points, 3 datasets, 2 of 3 won``; ``unit`` names what the effect counts."""
     if not c.tasks:
         return f"{c.verdict}: no dataset with runs of both"
     if not math.isfinite(c.effect):  # a contrast whose other side has no dataset with runs of both
@@ -731,7 +731,7 @@ def verdict_text(c: stats.Comparison) -> str:
     if c.versus_tasks:
         span += f" against {len(c.versus_tasks)}"
     seeds = f", {c.min_seeds} seed{'s' if c.min_seeds != 1 else ''} at least"
-    return (f"{c.verdict}: {c.effect:+.1f} [{c.low:+.1f}, {c.high:+.1f}] points, {span}, "
+    return (f"{c.verdict}: {c.effect:+.1f} [{c.low:+.1f}, {c.high:+.1f}] {unit}, {span}, "
             f"{c.wins} of {len(c.tasks)} won{seeds}")
 
 

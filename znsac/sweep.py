@@ -454,9 +454,9 @@ def runs_that_fit(run_seconds: Callable[[int], Sequence[float]], n: int, left_s:
 
 
 class RateKey(NamedTuple):
-    """A key of ``measured_rates``: the run's model (its algorithm as timed: ``RATE_ALGO``) and precision, its class (``"single"``, one run in its
-    process, or ``"stacked"``) and its task (``hopper``, ``ant``, ...); ``None`` in the last two pools over
-    them. A plain tuple of the same seven fields is the same key."""
+    """A key of ``measured_rates``: the run's model (its algorithm as timed: ``RATE_ALGO``) and precision, its
+    class (``"single"``, one run in its process, or ``"stacked"``) and its task (``hopper``, ``ant``, ...);
+    ``None`` in the last two pools over them. A plain tuple of the same seven fields is the same key."""
 
     algo: str
     hidden: int
@@ -479,9 +479,9 @@ class RateKey(NamedTuple):
 #: Algorithms whose runs are timed under another's key: ZNSAC-BC is SAC-BC with eq. (8)'s z-score of a batch's soft
 #: Q values in place of eq. (7)'s weight (rho over their mean magnitude), the same networks and updates, so one step
 #: costs the same (the stacked medians on the AMD EPYC in session 28, before the keys were pooled: SAC-BC 0.0145 s per
-#: run-step, ZNSAC-BC 0.0140). Apart, a key of one
-#: old end line held an estimate long: ZNSAC-BC's single on halfcheetah at 0.0222 (SAC-BC's singles there: 0.0163)
-#: deferred twelve rho-sweep runs, 35 minutes before a deadline, that took about 21 minutes each.
+#: run-step, ZNSAC-BC 0.0140). Apart, a key of one old end line held an estimate long: ZNSAC-BC's single on
+#: halfcheetah at 0.0222 (SAC-BC's singles there: 0.0163) deferred twelve rho-sweep runs, 35 minutes before a
+#: deadline, that took about 21 minutes each.
 RATE_ALGO: dict[str, str] = {"znsac_bc": "sac_bc"}
 
 
