@@ -631,8 +631,9 @@ def test_behaviour_table_and_curves(tmp_path):
 def test_study_progress_counts_finished_and_shared_runs(tmp_path):
     from znsac import sweep
 
-    assert book.study_progress(tmp_path)["finished"].tolist() == [0] * 9
-    assert book.study_progress(tmp_path)["of them bf16"].tolist() == [0] * 9
+    parts = len(book.STUDY_PARTS)
+    assert book.study_progress(tmp_path)["finished"].tolist() == [0] * parts
+    assert book.study_progress(tmp_path)["of them bf16"].tolist() == [0] * parts
     for seed in (0, 1, 2):
         (spec,) = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium", algos="td3_bc", seeds=str(seed))
         spec.out.mkdir(parents=True)
@@ -640,9 +641,10 @@ def test_study_progress_counts_finished_and_shared_runs(tmp_path):
         results.atomic_write_json(spec.out / results.DONE_FILE, {"status": "done", "steps": spec.config.steps})
     p = book.study_progress(tmp_path).set_index("grid", append=True)
     table1, baselines, ablation, rho, alpha_fixed, *side = p["finished"].tolist()
-    assert (table1, baselines, rho, alpha_fixed, *side) == (3, 0, 0, 0, 0, 0, 0, 0)  # a fixed temperature is another run
+    # a fixed temperature is another run, and so are 20 evaluation episodes (ant_falls)
+    assert (table1, baselines, rho, alpha_fixed, *side) == (3, 0, 0, 0, 0, 0, 0, 0, 0)
     assert ablation == 3  # TD3-BC at rho 2.5 on hopper-medium is also the ablation's fixed-lambda TD3-BC
-    assert p["runs"].tolist() == [180, 120, 36, 90, 18, 6, 3, 6, 6]
+    assert p["runs"].tolist() == [180, 120, 36, 90, 18, 6, 3, 6, 6, 6]
     assert p["datasets complete"].tolist()[0] == "0 of 20"
     # a run on another draw of the committed dataset is not the study's (find_study_runs)
     entry, md = hopper_medium_recipe()
