@@ -415,7 +415,8 @@ _FALLBACK_CORE_S_PER_STEP = 0.0060
 MIN_MEASURED_STEPS = 5_000
 #: ``measured_rates`` takes each key's median over only its latest this many end lines (by their ``time``): the
 #: code got faster over the sessions, and the end lines of slower code keep an estimate long, which leaves a core
-#: idle before a deadline. (A key with a single old line stays as long: the window does not pool keys.)
+#: idle before a deadline. (A key with a single old line stays as long: the window does not pool keys;
+#: ``RATE_ALGO`` pools the algorithms whose steps cost the same.)
 RECENT_END_LINES = 12
 #: A deadline's allowance over the estimated time of a group (the machine's load varies; the
 #: measured speeds are medians).
