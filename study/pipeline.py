@@ -31,12 +31,17 @@ refuses the first one it makes there, the job does not try the others, and the q
 random and medium-replay datasets, which that machine reproduces (the data chapter). Where a random or
 medium-replay dataset is refused too, the data job stops and the queues train nothing.
 
-``queue --data-first``: on a fresh 2-core machine, one core's job: it makes the queue's datasets, then
-becomes a queue. Start a plain ``queue`` beside it (it waits for the first dataset, minutes), and there are
-never more jobs than cores. With ``ZNSAC_UNTIL`` it makes only the datasets whose runs the session can
-train (``data_for_queue``), and later makes the next one whenever every line with runs left waits for
-one. A data job beside two queues put three processes on two cores (session 10, an AMD EPYC): BCQ trained
-at 122 ms per step there against 60 ms beside one other process, and the data job itself slowed as much.
+``queue --data-first``: on a fresh 2-core machine, each core's job: it makes the queue's datasets, then
+becomes a queue. Start one on each core (``study/run.sh queue-data-first`` twice): each claims a dataset before
+it makes it (``_claim``: a lock file under data/datasets, and one per task for the medium, expert and
+medium-expert, whose rollouts a job keeps for the medium-expert), so the two split the datasets and neither
+makes one the other is making. There are never more jobs than cores. With ``ZNSAC_UNTIL`` a job makes only
+the datasets whose runs the session can train (``data_for_queue``), and later makes the next one whenever
+every line with runs left waits for one. (Until session 29 a plain ``queue`` ran beside one data job and
+waited: on session 29's fresh Xeon the first two native Table 1 datasets took some 10 minutes each, one core
+idle meanwhile.) A data job beside two queues put three processes on two cores (session 10, an AMD EPYC):
+BCQ trained at 122 ms per step there against 60 ms beside one other process, and the data job itself slowed
+as much.
 
 ``queue``: each line ``GRID DATASETS [ALGOS]`` is ``znsac sweep GRID --budget reduced --datasets DATASETS
 --algos ALGOS --workers 1 --results data/results``, run for those of its datasets that are made already
@@ -59,6 +64,7 @@ the preload. The data job never preloads it.
 
 from __future__ import annotations
 
+import fcntl
 import fnmatch
 import functools
 import os
@@ -99,15 +105,12 @@ def _cause(name: str) -> str:
 
 
 def _learn_refused() -> None:
-    """Add to ``_refused`` what the committed reproduction records say machines like this one refused
-    (``generate.refused_here``), once per process: the native hopper-medium took a fresh AMD EPYC 7 minutes to
-    be refused again each session."""
-    global _records_read
-    if _records_read:
-        return
+    """Add to ``_refused`` what the reproduction records say machines like this one refused
+    (``generate.refused_here``): the native hopper-medium took a fresh AMD EPYC 7 minutes to be refused again
+    each session. Read again at each call (some twenty small files), so that a job learns what the other data
+    job was refused (``make_dataset`` writes the record before it refuses)."""
     from znsac import generate
 
-    _records_read = True
     for rec in generate.refused_here():
         name = rec["dataset"].removeprefix("znsac-").removesuffix("-v5")
         cause = _cause(name)
@@ -119,8 +122,31 @@ def _learn_refused() -> None:
                 + (f"no dataset sampled from a policy in the {cause} arithmetic is made here" if cause != "all"
                    else "no dataset is made here"))
 
+#: Where the data jobs claim what they make (``_claim``): a lock file per dataset, and one per task for the kinds
+#: sampled from its policies, which share rollouts (``data_for_queue``' cache). Git ignores data/datasets.
+CLAIMS_DIR = REPO / "data" / "datasets"
 
-_records_read = False
+
+def _claim_key(name: str) -> str:
+    """What a data job claims to make dataset ``name`` (``hopper-medium``): the task's sampled kinds together
+    (``hopper-sampled``: a job keeps their medium and expert rollouts for the medium-expert), else the dataset."""
+    from znsac import generate
+
+    return f"{name.split('-', 1)[0]}-sampled" if generate.name_is_sampled(name) else name
+
+
+def _claim(key: str):
+    """An open lock file that holds ``key`` (``_claim_key``) for this job until it is closed (or the process ends),
+    or None where another job holds it: two data jobs (``queue --data-first`` on each core of a fresh machine)
+    split the datasets between them, and neither makes what the other is making."""
+    CLAIMS_DIR.mkdir(parents=True, exist_ok=True)
+    f = open(CLAIMS_DIR / f".making-{key}.lock", "w")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        return None
+    return f
 
 
 def _makeable(names: list[str]) -> list[str]:
@@ -334,6 +360,8 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
     (``queue_datasets``): on a fresh machine the first sweeps can start within minutes, rather than after
     all twenty datasets, and a dataset whose runs are all finished is not made. A task's medium and
     expert rollouts are kept for its medium-expert (as ``generate.make_all`` does), then let go.
+    Each dataset is claimed before it is made (``_claim``; a task's sampled kinds as one, held while their rollouts
+    are kept), and one that another data job holds, or has made since this job read the list, is left to it.
 
     With ``until`` (epoch seconds), only what the session can use: no dataset is begun once the runs
     left on the datasets made (``ready_core_s``) would keep this machine's ``cores`` (default: those this
@@ -347,7 +375,7 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
     Returns ``"made"`` (every dataset the queue needs that this machine makes), ``"paused"`` (enough work made),
     ``"late"`` (past ``until``) or ``"refused"`` (a random or medium-replay dataset was refused: this machine
     makes none)."""
-    from znsac import generate, train
+    from znsac import train
 
     native = train.native_bf16("cpu")
     names = queue_datasets(path, native)
@@ -359,34 +387,54 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
         from znsac import sweep
 
         rates = sweep.measured_rates(REPO / "data" / "results", cpu=train.cpu_model())
-    caches: dict[str, dict] = {}
-    for i, name in enumerate(todo):
-        if name not in _makeable([name]):
-            continue
-        if until is not None:
-            left_s = until - time.time()
-            if left_s <= 0:
-                say(f"data stopped: past ZNSAC_UNTIL, {len(todo) - i} datasets not made")
-                return "late"
-            ready = ready_core_s(path, native, rates)
-            if ready >= cores * left_s:
-                say(f"data paused: the datasets made hold {ready / 3600:.1f} core-hours of runs, more than {cores} "
-                    f"cores have before ZNSAC_UNTIL ({cores * left_s / 3600:.1f}); {len(todo) - i} not made")
-                return "paused"
-        task = name.split("-", 1)[0]
-        say(f"making {name}")
-        if not _make(name, _cache=caches.setdefault(task, {})):
-            if "all" in _refused:
-                say("data stopped: this machine does not reproduce the committed datasets")
-                return "refused"
-            caches.pop(task, None)  # rollouts of a draw this machine does not reproduce: of no later use
-            continue
-        if not any(n.split("-", 1)[0] == task and generate.name_is_sampled(n) for n in todo[i + 1:]):
-            caches.pop(task, None)  # no later dataset of this task reuses its rollouts
-    say("the queue's datasets are made" if not _refused
-        else f"the queue's datasets are made, but for those sampled in the {' or '.join(sorted(_refused))} "
-             "arithmetic")
-    return "made"
+    caches: dict[str, dict] = {}  # claim key (a task's sampled kinds) -> its rollouts, kept for its medium-expert
+    held: dict = {}  # claim key -> its lock file (``_claim``): a task's, while this job keeps its rollouts
+    others: list[str] = []  # those another data job held
+    try:
+        for i, name in enumerate(todo):
+            if name not in _makeable([name]):
+                continue
+            key = _claim_key(name)
+            if key not in held:
+                claim = _claim(key)
+                if claim is None:
+                    say(f"{name}: another data job holds it ({key}); on to the next")
+                    others.append(name)
+                    continue
+                held[key] = claim
+            if not _not_made([name]):  # the other data job made it since this job read what to make
+                if key not in caches:
+                    held.pop(key).close()
+                continue
+            if until is not None:
+                left_s = until - time.time()
+                if left_s <= 0:
+                    say(f"data stopped: past ZNSAC_UNTIL, {len(todo) - i} datasets not made")
+                    return "late"
+                ready = ready_core_s(path, native, rates)
+                if ready >= cores * left_s:
+                    say(f"data paused: the datasets made hold {ready / 3600:.1f} core-hours of runs, more than "
+                        f"{cores} cores have before ZNSAC_UNTIL ({cores * left_s / 3600:.1f}); {len(todo) - i} not made")
+                    return "paused"
+            say(f"making {name}")
+            if not _make(name, _cache=caches.setdefault(key, {})):
+                if "all" in _refused:
+                    say("data stopped: this machine does not reproduce the committed datasets")
+                    return "refused"
+                caches.pop(key, None)  # rollouts of a draw this machine does not reproduce: of no later use
+                held.pop(key).close()
+                continue
+            if not any(_claim_key(n) == key for n in todo[i + 1:]):
+                caches.pop(key, None)  # no later dataset of this task reuses its rollouts: they, and the claim, go
+                held.pop(key).close()
+        say(("the queue's datasets are made" if not _refused
+             else f"the queue's datasets are made, but for those sampled in the {' or '.join(sorted(_refused))} "
+                  "arithmetic")
+            + (f"; another data job has {', '.join(others)}" if others else ""))
+        return "made"
+    finally:
+        for f in held.values():
+            f.close()
 
 
 #: The queue lines already named as skipped, unreadable to this process's code (each is said once).
@@ -504,10 +552,18 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
                 say("queue done: no line has runs left" if until is None or not tried
                     else "queue done: no line has runs left that fit before ZNSAC_UNTIL")
                 return
-            unmade = _makeable(_not_made(queue_datasets(path, native))) if make_data else []
-            if unmade:
-                say(f"queue: every line with runs left waits for a dataset; making {unmade[0]}")
-                _make(unmade[0])
+            tried_one = False
+            for name in _makeable(_not_made(queue_datasets(path, native))) if make_data else []:
+                claim = _claim(_claim_key(name))
+                if claim is None:  # another data job is making it, or its task's: the next
+                    continue
+                with claim:
+                    if _not_made([name]):  # (not made by that job since)
+                        say(f"queue: every line with runs left waits for a dataset; making {name}")
+                        _make(name)
+                tried_one = True
+                break
+            if tried_one:
                 continue
             if waiting_for != "; ".join(waiting):
                 waiting_for = "; ".join(waiting)

@@ -10,8 +10,8 @@
 #   study/run.sh queue-data [FILE]            only the datasets the queue needs, in its order (a fresh machine)
 #   study/run.sh queue [FILE]                 the sweeps of study/queue.txt in its order, re-read after each sweep
 #                                             (ZNSAC_UNTIL=+170m: only the stacks that finish by then; pipeline.py)
-#   study/run.sh queue-data-first [FILE]      queue-data, then queue, in one job: on a fresh machine, this beside
-#                                             one `queue` keeps to one job per core
+#   study/run.sh queue-data-first [FILE]      queue-data, then queue, in one job: on a fresh machine start it
+#                                             twice, one job per core; the two split the datasets (pipeline.py)
 #   study/run.sh pack TASK                    the behaviour run's last checkpoint as a small pack in data/runpacks/
 #   study/run.sh status                       where the behaviour runs and the sweeps stand
 #   study/run.sh supersede                    after a dataset is re-made in another recipe: its old runs leave
@@ -74,8 +74,9 @@ case "${1:-}" in
     nohup $PY study/pipeline.py queue ${2:+"$2"} >> "$RUNS/logs/queue.log" 2>&1 &
     echo "queue: pid $!, log $RUNS/logs/queue.log" ;;
   queue-data-first)
-    nohup $PY study/pipeline.py queue --data-first ${2:+"$2"} >> "$RUNS/logs/queue-data-first.log" 2>&1 &
-    echo "queue-data-first: pid $!, log $RUNS/logs/queue-data-first.log" ;;
+    log="$RUNS/logs/queue-data-first-$$.log"  # one per job: two run side by side
+    nohup $PY study/pipeline.py queue --data-first ${2:+"$2"} >> "$log" 2>&1 &
+    echo "queue-data-first: pid $!, log $log" ;;
   pack)
     task=$2
     $PY -c "from znsac.generate import pack_run; m = pack_run('$RUNS/behaviour/$task-s0', 'data/runpacks/$task-s0'); print(f\"packed {m['env_step']} env steps, {len(m['files'])} files\")"

@@ -13,9 +13,10 @@ SPEC = importlib.util.spec_from_file_location("study_pipeline", REPO / "study" /
 
 
 @pytest.fixture
-def pipeline(monkeypatch):
+def pipeline(monkeypatch, tmp_path):
     mod = importlib.util.module_from_spec(SPEC)
     SPEC.loader.exec_module(mod)
+    monkeypatch.setattr(mod, "CLAIMS_DIR", tmp_path / "claims")  # not the repository's: a data job may hold those
     monkeypatch.setattr(mod, "say", lambda msg: None)
     monkeypatch.setattr(train, "native_bf16", lambda device="cpu", cpuinfo=None: True)  # whatever this CPU is
     monkeypatch.setattr(mod, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: None)  # nothing built or preloaded
@@ -198,6 +199,86 @@ def test_ready_work_counts_the_lines_up_to_the_first_that_waits_for_a_dataset(pi
     assert pipeline.ready_core_s(q, native_bf16=True, rates=rates) == pytest.approx(3_000 + 2 * 3 * 1_000)
 
 
+def test_two_data_jobs_split_the_datasets_and_a_task_s_sampled_kinds_stay_with_one(pipeline, monkeypatch, tmp_path):
+    """On a fresh machine each core's ``queue --data-first`` makes datasets: each claims what it makes (a lock
+    file), and a task's medium, expert and medium-expert go to one job, which keeps their rollouts."""
+    todo = ["hopper-medium", "walker2d-medium-expert", "hopper-random", "hopper-medium-expert", "walker2d-medium"]
+    made, seen, caches = set(), [], []
+    monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: todo)
+    monkeypatch.setattr(pipeline, "_not_made", lambda names: [n for n in names if n not in made])
+
+    def make(name, progress, _cache):
+        name = name.removeprefix("znsac-").removesuffix("-v5")
+        # what the other job could claim while this one makes ``name``
+        seen.append((name, {k: pipeline._claim(k) is None for k in ("hopper-sampled", "walker2d-sampled")}))
+        caches.append(_cache)
+        made.add(name)
+
+    monkeypatch.setattr(generate, "make_dataset", make)
+    said = []
+    monkeypatch.setattr(pipeline, "say", said.append)
+    other = pipeline._claim("hopper-sampled")  # the other job is making hopper-medium
+    assert other is not None and pipeline._claim("hopper-sampled") is None
+    assert pipeline.data_for_queue(tmp_path / "q.txt") == "made"
+    assert [n for n, _ in seen] == ["walker2d-medium-expert", "hopper-random", "walker2d-medium"]
+    # walker2d's claim is held from its medium-expert to its medium (their rollouts are shared), then let go
+    assert [held for _, held in seen] == [{"hopper-sampled": True, "walker2d-sampled": True}] * 3
+    assert caches[0] is caches[2] and pipeline._claim("walker2d-sampled") is not None
+    assert said[-1] == "the queue's datasets are made; another data job has hopper-medium, hopper-medium-expert"
+    # that job makes hopper-medium; once it lets go, this job makes what is left of hopper's, not hopper-medium again
+    made.add("hopper-medium")
+    other.close()
+    seen.clear()
+    assert pipeline.data_for_queue(tmp_path / "q.txt") == "made"
+    assert [n for n, _ in seen] == ["hopper-medium-expert"]
+    # a dataset made by the other job after this one read its list is not made again
+    made.clear()
+    monkeypatch.setattr(generate, "make_dataset", lambda name, progress, _cache: (
+        seen.append(name), made.update({"walker2d-medium-expert", "walker2d-medium"})))
+    seen.clear()
+    pipeline.data_for_queue(tmp_path / "q.txt")
+    assert seen == ["znsac-hopper-medium-v5", "znsac-hopper-random-v5", "znsac-hopper-medium-expert-v5"]
+
+
+def test_a_data_job_learns_what_the_other_was_refused_before_its_next_dataset(pipeline, monkeypatch, tmp_path):
+    """The other job's refusal record (written before ``make_dataset`` refuses) is read before each dataset."""
+    records = []
+    monkeypatch.setattr(generate, "refused_here", lambda manifest=None: list(records))
+    monkeypatch.setattr(generate, "dataset_arithmetic", lambda name: "native")
+    tries = []
+
+    def make(name, progress, _cache=None):
+        tries.append(name.removeprefix("znsac-").removesuffix("-v5"))
+        if tries[-1] == "hopper-random":  # meanwhile the other job was refused walker2d-medium
+            records.append({"dataset": "znsac-walker2d-medium-v5", "path": str(tmp_path / "r.json")})
+
+    monkeypatch.setattr(generate, "make_dataset", make)
+    monkeypatch.setattr(pipeline, "queue_datasets",
+                        lambda path, native: ["hopper-random", "hopper-medium", "walker2d-random"])
+    monkeypatch.setattr(pipeline, "_not_made", lambda names: [n for n in names if n not in tries])
+    assert pipeline.data_for_queue(tmp_path / "q.txt") == "made"
+    assert tries == ["hopper-random", "walker2d-random"]
+
+
+def test_a_queue_that_makes_data_leaves_what_another_data_job_holds(pipeline, monkeypatch, tmp_path):
+    q = tmp_path / "queue.txt"
+    q.write_text("table1 hopper-medium td3_bc\ntable1 walker2d-random td3_bc\n")
+    made = {"hopper-medium": False, "walker2d-random": False}
+    left = {("table1", "hopper-medium"): 3, ("table1", "walker2d-random"): 3}
+    calls, sleeps = fake_study(pipeline, monkeypatch, made, left)
+    monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: [n for n in made if left[("table1", n)]])
+    monkeypatch.setattr(pipeline, "_not_made", lambda names: [n for n in names if not made[n]])
+    tries = []
+    monkeypatch.setattr(generate, "make_dataset", lambda name, progress: (
+        tries.append(name), made.__setitem__(name.removeprefix("znsac-").removesuffix("-v5"), True)))
+    other = pipeline._claim("hopper-sampled")
+    pipeline.queue(q, make_data=True)
+    # it made walker2d-random and trained on it; hopper-medium it waited for (the fake sleep makes it, then it ran)
+    assert tries == ["znsac-walker2d-random-v5"]
+    assert calls == [("table1", ("walker2d-random",)), ("table1", ("hopper-medium",))] and len(sleeps) == 2
+    other.close()
+
+
 def test_a_queue_that_makes_data_makes_the_next_dataset_rather_than_wait(pipeline, monkeypatch, tmp_path):
     from znsac import generate
 
@@ -272,6 +353,7 @@ def test_a_machine_that_does_not_reproduce_the_native_sampled_datasets_makes_the
     tries.clear()
     fresh = importlib.util.module_from_spec(SPEC)
     SPEC.loader.exec_module(fresh)  # another process: it has learnt nothing yet
+    monkeypatch.setattr(fresh, "CLAIMS_DIR", tmp_path / "claims")
     monkeypatch.setattr(fresh, "say", said.append)
     monkeypatch.setattr(fresh, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: None)
     status = {"hopper-medium": False, "walker2d-random": False}
@@ -334,6 +416,7 @@ def test_a_machine_that_refuses_a_random_dataset_makes_none_and_trains_on_none(p
         DataError("behaviour policy missing: data/behaviour/hopper/medium.npz not found")))
     fresh = importlib.util.module_from_spec(SPEC)
     SPEC.loader.exec_module(fresh)
+    monkeypatch.setattr(fresh, "CLAIMS_DIR", tmp_path / "claims")
     monkeypatch.setattr(fresh, "queue_datasets", lambda path, native: ["hopper-medium"])
     monkeypatch.setattr(fresh, "_not_made", lambda names: names)
     with pytest.raises(DataError, match="medium.npz not found"):
