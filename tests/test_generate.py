@@ -378,7 +378,10 @@ class TestMakeDataset:
         path = gen.make_dataset("hopper-random", out_dir=tmp_path, size=500, progress=False, manifest=manifest)
         entry = gen.manifest_datasets(manifest)["znsac-hopper-random-v5"]
         assert gen.reproductions(manifest) == []  # a first making reproduces nothing
+        gen.update_manifest(manifest, datasets={"znsac-hopper-random-v5": {**entry, "generation_s": 123.4}})
+        committed = manifest.read_bytes()
         assert gen.make_dataset("hopper-random", out_dir=tmp_path, size=500, progress=False, manifest=manifest) == path
+        assert manifest.read_bytes() == committed  # the same file: its entry keeps the first making's time
         (same,) = gen.reproductions(manifest)
         assert same["arrays_reproduced"] and same["file_reproduced"] and same["array_hash"] == entry["array_hash"]
         assert same["dataset"] == "znsac-hopper-random-v5" and same["arithmetic"] == "native"

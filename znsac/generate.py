@@ -1571,6 +1571,11 @@ def make_dataset(
         if remade:
             write_reproduction(reproduction_record(parsed.name, meta, entry, new_entry["file_sha256"], elapsed),
                                manifest)
+            if new_entry["file_sha256"] == entry.get("file_sha256") and "generation_s" in entry:
+                # the committed file again: its entry keeps the first making's time, and this one's is in its
+                # record. (A re-making that reuses a medium-expert's rollouts takes seconds: session 29's
+                # walker2d-expert 11.4 s, against the 692 s of the medium-expert that rolled them out.)
+                new_entry["generation_s"] = entry["generation_s"]
         update_manifest(manifest, datasets={parsed.name: new_entry})
     return path
 
