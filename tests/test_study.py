@@ -57,6 +57,17 @@ def fake_study(mod, monkeypatch, made: dict[str, bool], left: dict[tuple, int], 
     return calls, sleeps
 
 
+def fake_table1_data(mod, monkeypatch, made: dict[str, bool], left: dict[tuple, int]) -> list[str]:
+    """Beside ``fake_study``, for a queue that makes data: the queue needs the datasets with ``table1`` runs left,
+    those not ``made`` are to make, and ``generate.make_dataset`` makes one. Returns the list of names made."""
+    tries = []
+    monkeypatch.setattr(mod, "queue_datasets", lambda path, native: [n for n in made if left[("table1", n)]])
+    monkeypatch.setattr(mod, "_not_made", lambda names: [n for n in names if not made[n]])
+    monkeypatch.setattr(generate, "make_dataset", lambda name, progress: (
+        tries.append(name), made.__setitem__(name.removeprefix("znsac-").removesuffix("-v5"), True)))
+    return tries
+
+
 def test_queue_runs_lines_in_order_on_made_datasets_and_waits_for_the_rest(pipeline, monkeypatch, tmp_path):
     q = tmp_path / "queue.txt"
     q.write_text("# comment\ntable1 hopper-medium td3_bc\nbf16_check walker2d-medium\ntable1 hopper-* td3_bc,sac_bc\n")
@@ -266,11 +277,7 @@ def test_a_queue_that_makes_data_leaves_what_another_data_job_holds(pipeline, mo
     made = {"hopper-medium": False, "walker2d-random": False}
     left = {("table1", "hopper-medium"): 3, ("table1", "walker2d-random"): 3}
     calls, sleeps = fake_study(pipeline, monkeypatch, made, left)
-    monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: [n for n in made if left[("table1", n)]])
-    monkeypatch.setattr(pipeline, "_not_made", lambda names: [n for n in names if not made[n]])
-    tries = []
-    monkeypatch.setattr(generate, "make_dataset", lambda name, progress: (
-        tries.append(name), made.__setitem__(name.removeprefix("znsac-").removesuffix("-v5"), True)))
+    tries = fake_table1_data(pipeline, monkeypatch, made, left)
     other = pipeline._claim("hopper-sampled")
     pipeline.queue(q, make_data=True)
     # it made walker2d-random and trained on it; hopper-medium it waited for (the fake sleep makes it, then it ran)
@@ -280,19 +287,15 @@ def test_a_queue_that_makes_data_leaves_what_another_data_job_holds(pipeline, mo
 
 
 def test_a_queue_that_makes_data_makes_the_next_dataset_rather_than_wait(pipeline, monkeypatch, tmp_path):
-    from znsac import generate
-
     q = tmp_path / "queue.txt"
     q.write_text("table1 hopper-medium td3_bc\ntable1 walker2d-medium td3_bc\n")
     made = {"hopper-medium": True, "walker2d-medium": False}
     left = {("table1", "hopper-medium"): 3, ("table1", "walker2d-medium"): 3}
     calls, sleeps = fake_study(pipeline, monkeypatch, made, left)
-    monkeypatch.setattr(pipeline, "queue_datasets", lambda path, native: [n for n in made if left[("table1", n)]])
-    monkeypatch.setattr(pipeline, "_not_made", lambda names: [n for n in names if not made[n]])
-    monkeypatch.setattr(generate, "make_dataset",
-                        lambda name, progress: made.__setitem__(name.removeprefix("znsac-").removesuffix("-v5"), True))
+    tries = fake_table1_data(pipeline, monkeypatch, made, left)
     pipeline.queue(q, make_data=True)
     assert calls == [("table1", ("hopper-medium",)), ("table1", ("walker2d-medium",))] and sleeps == []
+    assert tries == ["znsac-walker2d-medium-v5"]
 
 
 def test_a_machine_that_refused_a_native_sampled_dataset_before_does_not_try_one_again(pipeline, monkeypatch, tmp_path):
