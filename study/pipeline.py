@@ -338,7 +338,7 @@ def ready_core_s(path: Path, native_bf16: bool, rates: dict | None = None) -> fl
     from znsac import sweep, train
 
     if rates is None:
-        rates = sweep.measured_rates(REPO / "data" / "results", cpu=train.cpu_model())
+        rates = sweep.measured_rates(REPO / "data" / "results", cpu=train.cpu_label())
     seen: dict[Path, float] = {}
     for line_grid, patterns, algos in _read_queue(path):
         grid = grid_here(line_grid, native_bf16)
@@ -386,7 +386,7 @@ def data_for_queue(path: Path, until: float | None = None, cores: int | None = N
     if until is not None:
         from znsac import sweep
 
-        rates = sweep.measured_rates(REPO / "data" / "results", cpu=train.cpu_model())
+        rates = sweep.measured_rates(REPO / "data" / "results", cpu=train.cpu_label())
     caches: dict[str, dict] = {}  # claim key (a task's sampled kinds) -> its rollouts, kept for its medium-expert
     held: dict = {}  # claim key -> its lock file (``_claim``): a task's, while this job keeps its rollouts
     others: list[str] = []  # those another data job held
@@ -647,8 +647,9 @@ def stage_finished(dirs: Sequence[Path] = (REPO / "data" / "results", REPO / "da
     """``git add`` the untracked files of every finished run (a ``done.json`` beside them) under ``dirs`` in the
     git work tree ``repo``, and return those runs' directories. A run still training (no ``done.json``) is left
     out, and so are the files ``.gitignore`` names (checkpoints, sweep locks): what a session commits at its end
-    is then whole run records only. A directory of ``dirs`` that does not exist is skipped."""
-    from znsac import results
+    is then whole run records only. A directory of ``dirs`` that does not exist is skipped. Each directory's rate
+    probes (``sweep.PROBES_FILE``, the deadline's measure of a new CPU) are added too."""
+    from znsac import results, sweep
 
     dirs = [Path(d) for d in dirs if Path(d).is_dir()]
     if not dirs:
@@ -660,6 +661,9 @@ def stage_finished(dirs: Sequence[Path] = (REPO / "data" / "results", REPO / "da
     staged = [str(f.relative_to(repo)) for f in files if f.parent in runs]
     for i in range(0, len(staged), 200):  # a bounded command line
         subprocess.run(["git", "add", "--", *staged[i:i + 200]], cwd=repo, check=True)
+    probes = [str((d / sweep.PROBES_FILE).relative_to(repo)) for d in dirs if (d / sweep.PROBES_FILE).is_file()]
+    if probes:
+        subprocess.run(["git", "add", "--", *probes], cwd=repo, check=True)
     say(f"stage: {len(staged)} files of {len(runs)} finished runs added" if runs else "stage: no finished run to add")
     return runs
 

@@ -770,6 +770,9 @@ def test_stage_adds_the_files_of_finished_runs_only(pipeline, tmp_path):
     assert pipeline.stage_finished([repo / "results"], repo) == []  # committed: nothing new
     assert git("status", "--short", "results").split() == ["??", "results/table1/reduced/a__seed1/"]
     assert training.is_dir()
+    (repo / "results" / "rate_probes.jsonl").write_text('{"core_s_per_step": 0.03}\n')  # a new CPU's probe
+    assert pipeline.stage_finished([repo / "results"], repo) == []
+    assert git("diff", "--cached", "--name-only").split() == ["results/rate_probes.jsonl"]
 
 
 def test_convert_remakes_a_tasks_three_sampled_kinds_portable_at_once_then_supersedes(pipeline, monkeypatch, tmp_path):

@@ -17,7 +17,7 @@ from znsac import results, sweep
 from znsac.cli import main
 from znsac.config import Config
 from znsac.errors import ConfigError
-from znsac.train import cpu_model
+from znsac.train import cpu_label
 
 #: The smoke grid of the tests: 2 datasets x 2 algorithms x 2 seeds, small networks.
 SMOKE = ["table1", "--budget", "smoke", "--datasets", "hopper-random,walker2d-random", "--algos", "td3_bc,sac_bc",
@@ -389,6 +389,32 @@ def test_measured_rates_for_one_cpu_take_its_own_and_scale_the_others_by_its_rat
         {"sac_bc": 0.030, "td3_bc": 0.020, "bcq": 0.140})  # the pooled medians 0.015 and 0.010, times 2
 
 
+def test_a_cpu_with_no_end_line_takes_its_probe_and_scales_the_others_by_it(tmp_path):
+    """Session 31: an AMD EPYC twice as slow as every CPU in the records. Its probe (one stack's measured
+    speed) gives it a ratio to the others, where the slowest of their estimates would have been half its
+    speed; its first end line then replaces the probe."""
+    runs = sweep.expand("table1", "reduced", tmp_path, datasets="halfcheetah-medium", algos="iql,td3_bc", seeds="0")
+    runs = sorted(runs, key=lambda r: r.config.algo)  # iql, td3_bc
+    for run, rate in zip(runs, (0.016, 0.008)):  # on a fast CPU
+        run.out.mkdir(parents=True)
+        results.atomic_write_json(run.out / results.CONFIG_FILE, {"config": run.config.to_dict()})
+        sweep._append_attempt(run.out, {"event": "end", "status": "done", "steps_trained": 100_000,
+                                        "core_s_per_step": rate, "group_size": 4, "cpu": "fast"})
+    pooled = lambda rates: {k.algo: v for k, v in rates.items() if k.is_pooled}  # noqa: E731
+    assert pooled(sweep.measured_rates(tmp_path, cpu="slow")) == pytest.approx({"iql": 0.016, "td3_bc": 0.008})
+    assert not sweep.cpu_measured(tmp_path, "slow")
+    iql = runs[0].config.to_dict()
+    (tmp_path / sweep.PROBES_FILE).write_text(json.dumps({"cpu": "slow", "config": iql, "group_size": 4,
+                                                         "core_s_per_step": 0.032}) + "\n")
+    assert sweep.cpu_measured(tmp_path, "slow") and not sweep.cpu_measured(tmp_path, "other")
+    assert pooled(sweep.measured_rates(tmp_path, cpu="slow")) == pytest.approx({"iql": 0.032, "td3_bc": 0.016})
+    assert pooled(sweep.measured_rates(tmp_path, cpu="fast")) == pytest.approx({"iql": 0.016, "td3_bc": 0.008})
+    assert pooled(sweep.measured_rates(tmp_path)) == pytest.approx({"iql": 0.016, "td3_bc": 0.008})  # no cpu: no probes
+    sweep._append_attempt(runs[0].out, {"event": "end", "status": "done", "steps_trained": 100_000,
+                                        "core_s_per_step": 0.024, "group_size": 4, "cpu": "slow"})
+    assert pooled(sweep.measured_rates(tmp_path, cpu="slow")) == pytest.approx({"iql": 0.024, "td3_bc": 0.012})
+
+
 # --------------------------------------------------------------------------- a deadline
 
 
@@ -529,6 +555,28 @@ def test_until_measures_the_speed_again_before_each_start(tmp_path, data_dir, mo
     assert report.done == [runs[0].name] and report.deferred == [runs[1].name] and speeds == [1.0, 10.0]
 
 
+def test_until_on_a_cpu_new_to_the_records_probes_it_once_before_the_first_start(tmp_path, data_dir, monkeypatch):
+    """No speed measured on this CPU: the first stack is probed (trained briefly in a scratch directory), the
+    probe recorded under its label, and the deadline decided at the measured speed (here: nothing fits).
+    A second sweep finds the probe and does not probe again."""
+    runs = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-random", algos="td3_bc", seeds="0,1",
+                        data_dir=data_dir, overrides={"hidden": 32, "batch_size": 64, "steps": 60, "eval_every": 0})
+    monkeypatch.setattr("znsac.train.cpu_label", lambda cpuinfo=None: "test CPU (family 0, model 0)")
+    logs = []
+    report = sweep.run_sweep(runs, workers=1, group_size=2, until=time.time() + 0.5, log=logs.append)
+    assert sorted(report.deferred) == sorted(r.name for r in runs) and report.done == []
+    assert all(not r.out.joinpath(results.DONE_FILE).exists() for r in runs)  # the probe trained elsewhere
+    (line,) = sweep._read_jsonl(tmp_path / sweep.PROBES_FILE)
+    assert line["cpu"] == "test CPU (family 0, model 0)" and line["group_size"] == 2 and line["steps"] == 60
+    assert line["eval_episodes"] == 2 and line["core_s_per_step"] > 0  # the smoke budget's 2 at the end and line["config"]["algo"] == "td3_bc"
+    assert any("no speed measured on this CPU (test CPU (family 0, model 0))" in m for m in logs)
+    key = sweep._rate_key(runs[0].config.to_dict())
+    assert sweep.measured_rates(tmp_path, cpu="test CPU (family 0, model 0)")[key] == line["core_s_per_step"]
+    logs.clear()
+    sweep.run_sweep(runs, workers=1, group_size=2, until=time.time() + 0.5, log=logs.append)
+    assert not any("probe" in m for m in logs) and len(sweep._read_jsonl(tmp_path / sweep.PROBES_FILE)) == 1
+
+
 def test_runs_another_process_holds_are_left_to_it_and_the_rest_stack_together(tmp_path, data_dir):
     """Two sweeps on one grid: a run held when the sweep starts is never grouped, and one taken after the
     stacks were made (here, as the sweep logs them) is dropped from its stack before the deadline trims
@@ -634,7 +682,7 @@ def check_complete_once(root: Path) -> dict[str, list[dict]]:
         froms = [a["from_step"] for a in starts]
         assert froms == sorted(froms) and all(f < budget.steps for f in froms)
         assert ends[0]["steps_trained"] == budget.steps - froms[-1]
-        assert ends[0]["cpu"] == cpu_model()  # the machine its speed was measured on
+        assert ends[0]["cpu"] == cpu_label()  # the machine its speed was measured on
         logs[d.name] = attempts
     return logs
 

@@ -205,6 +205,10 @@ def test_cpu_description_tells_two_epycs_apart_by_family_model_and_isa():
                  "isa": ["avx2"]}
     assert a["model_name"] == b["model_name"] and (b["model"], b["isa"]) == ("17", ["avx2", "avx512f", "avx512_bf16"])
     assert trainer.cpu_description("")["model"] == "unknown" and trainer.cpu_description("")["isa"] == []
+    # the label the sweep's speeds go by tells them apart too
+    assert (trainer.cpu_label(zen3), trainer.cpu_label(zen4)) == ("AMD EPYC (family 25, model 1)",
+                                                                 "AMD EPYC (family 25, model 17)")
+    assert trainer.cpu_label("") == "unknown (family unknown, model unknown)"
 
 
 def test_mkl_intel_preloaded_reads_ld_preload_paths_not_substrings():

@@ -421,6 +421,11 @@ RECENT_END_LINES = 12
 #: A deadline's allowance over the estimated time of a group (the machine's load varies; the
 #: measured speeds are medians).
 UNTIL_MARGIN = 1.2
+#: A results root's rate probes (:func:`probe_rate`), one JSON line each.
+PROBES_FILE = "rate_probes.jsonl"
+#: Steps of a rate probe: a stack of 4 IQL runs takes about a minute on the slowest CPU seen (0.033 core-s per
+#: run-step), and its rate comes within a few per cent of the runs' own.
+PROBE_STEPS = 500
 
 
 def parse_until(text: str, now: float | None = None) -> float:
@@ -536,21 +541,63 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
     of the cheaper tasks, put the deadline's single runs short (session 22's last one ended 8 minutes after it)
     and session 23's TD3-BC ant stack at 0.0097 (its end line: 0.0130).
 
-    With ``cpu`` (a model name, ``train.cpu_model()``), the rates are this CPU's: a key measured on it
+    With ``cpu`` (a label, ``train.cpu_label()``: the model name with its family and model; end lines before
+    session 31 name the model alone, and count as another CPU), the rates are this CPU's: a key measured on it
     (an end line's ``cpu``; older lines have none, and count as one CPU) takes the median of those
     attempts alone; a key measured only on other CPUs takes theirs times the median ratio, this CPU
-    to the others, over the keys measured on both.
+    to the others, over the keys measured on both. A CPU with no end line of its own takes its rate probes
+    (:func:`probe_rate`, a root's :data:`PROBES_FILE`) in their place; its first end lines replace them.
 
     A CPU with no such ratio (new to the records) gets, for each key, the slowest of the other CPUs'
     estimates, each made the same way as if it were this one. A deadline's estimate on a machine of
     unknown speed so errs long: a stack that ends after the session is lost, one that ends early only
     leaves a core idle. Measured in session 10: the pooled median, 9.8 ms per SAC-BC run-step, put a
-    6-run stack on a new AMD EPYC at 2 hours; it ran at 26 ms, 4.4 hours."""
+    6-run stack on a new AMD EPYC at 2 hours; it ran at 26 ms, 4.4 hours. The slowest estimate is no bound
+    either (session 31's EPYC ran at twice every other CPU's), so a deadline's sweep probes a CPU new to the
+    records before its first start (:func:`run_sweep`)."""
     import statistics
 
+    by_cpu, probes = _rate_lines(roots, pooled=cpu is None)
+    # each key's latest RECENT_END_LINES (a line without a time counts as the oldest)
+    by_cpu, probes = ({c: {k: [r for _, r in sorted(v)[-RECENT_END_LINES:]] for k, v in keys.items()}
+                       for c, keys in lines.items()} for lines in (by_cpu, probes))
+    med = statistics.median
+
+    def estimate(c) -> tuple[dict[RateKey, float], bool]:
+        """CPU ``c``'s rates, and whether it had a ratio to scale the others' keys by."""
+        others: dict[RateKey, list[float]] = {}
+        for other, rates in by_cpu.items():
+            if other != c:
+                for k, v in rates.items():
+                    others.setdefault(k, []).extend(v)
+        own = {k: med(v) for k, v in (by_cpu.get(c) or probes.get(c, {})).items()}
+        ratios = [own[k] / med(v) for k, v in others.items() if k in own and k.is_pooled]
+        out = {k: med(v) * med(ratios) for k, v in others.items()} if ratios else {}
+        return {**out, **own}, bool(ratios)
+
+    if cpu is None:
+        return _with_task_factors(estimate(None)[0])
+    rates, scaled = estimate(cpu)
+    if not scaled:
+        own = by_cpu.get(cpu) or probes.get(cpu, {})
+        for other in by_cpu.keys() - {cpu}:
+            for k, v in estimate(other)[0].items():
+                if k not in rates or (k not in own and v > rates[k]):
+                    rates[k] = v
+    return _with_task_factors(rates)
+
+
+def _rate_lines(roots: str | os.PathLike | Iterable[str | os.PathLike], pooled: bool = False
+                ) -> tuple[dict[str | None, dict[RateKey, list[tuple[str, float]]]],
+                           dict[str | None, dict[RateKey, list[tuple[str, float]]]]]:
+    """The speeds recorded under ``roots``, by CPU (``None`` for lines without one, and for all with ``pooled``)
+    and :class:`RateKey`, as (time, core-seconds per run-step): the finished attempts' end lines (each run's
+    :data:`ATTEMPTS_FILE`, of at least ``MIN_MEASURED_STEPS`` steps), and apart from them the rate probes (each
+    root's :data:`PROBES_FILE`, :func:`probe_rate`)."""
     if isinstance(roots, (str, os.PathLike)):
         roots = [roots]
-    by_cpu: dict[str | None, dict[RateKey, list[float]]] = {}  # cpu -> key -> rates
+    by_cpu: dict[str | None, dict[RateKey, list[tuple[str, float]]]] = {}  # cpu -> key -> (time, rate)
+    probes: dict[str | None, dict[RateKey, list[tuple[str, float]]]] = {}
     for root in roots:
         root = Path(root)
         if not root.exists():
@@ -567,35 +614,73 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
                 rate = rec.get("core_s_per_step")
                 long_enough = rec.get("steps_trained", 0) >= MIN_MEASURED_STEPS
                 if rec.get("event") == "end" and rec.get("status") == "done" and rate and long_enough:
-                    mine = rec.get("cpu") if cpu is not None else None  # without ``cpu``, one pool
+                    mine = None if pooled else rec.get("cpu")
                     for key in _rate_keys(config, rec.get("group_size")):
                         by_cpu.setdefault(mine, {}).setdefault(key, []).append((str(rec.get("time", "")), float(rate)))
-    # each key's latest RECENT_END_LINES (a line without a time counts as the oldest)
-    by_cpu = {c: {k: [r for _, r in sorted(v)[-RECENT_END_LINES:]] for k, v in keys.items()}
-              for c, keys in by_cpu.items()}
-    med = statistics.median
+        for rec in _read_jsonl(root / PROBES_FILE):
+            if rec.get("core_s_per_step") and isinstance(rec.get("config"), dict):
+                mine = None if pooled else rec.get("cpu")
+                for key in _rate_keys(rec["config"], rec.get("group_size")):
+                    probes.setdefault(mine, {}).setdefault(key, []).append((str(rec.get("time", "")),
+                                                                             float(rec["core_s_per_step"])))
+    return by_cpu, probes
 
-    def estimate(c) -> tuple[dict[RateKey, float], bool]:
-        """CPU ``c``'s rates, and whether it had a ratio to scale the others' keys by."""
-        others: dict[RateKey, list[float]] = {}
-        for other, rates in by_cpu.items():
-            if other != c:
-                for k, v in rates.items():
-                    others.setdefault(k, []).extend(v)
-        own = {k: med(v) for k, v in by_cpu.get(c, {}).items()}
-        ratios = [own[k] / med(v) for k, v in others.items() if k in own and k.is_pooled]
-        out = {k: med(v) * med(ratios) for k, v in others.items()} if ratios else {}
-        return {**out, **own}, bool(ratios)
 
-    if cpu is None:
-        return _with_task_factors(estimate(None)[0])
-    rates, scaled = estimate(cpu)
-    if not scaled:
-        for other in by_cpu.keys() - {cpu}:
-            for k, v in estimate(other)[0].items():
-                if k not in rates or (k not in by_cpu.get(cpu, {}) and v > rates[k]):
-                    rates[k] = v
-    return _with_task_factors(rates)
+def cpu_measured(roots: str | os.PathLike | Iterable[str | os.PathLike], cpu: str) -> bool:
+    """Whether ``roots`` hold a speed measured on ``cpu`` (a label, ``train.cpu_label``): an end line of a finished
+    attempt long enough to count, or a rate probe."""
+    by_cpu, probes = _rate_lines(roots)
+    return bool(by_cpu.get(cpu) or probes.get(cpu))
+
+
+def probe_rate(runs: Sequence[RunSpec], root: str | os.PathLike, steps: int = PROBE_STEPS,
+               log: Callable[[str], None] = print) -> float:
+    """Core-seconds per run-step of ``runs`` stacked in one process here, measured, and recorded in ``root``'s
+    :data:`PROBES_FILE` under this CPU's label (``train.cpu_label``), where :func:`measured_rates` reads it for
+    a CPU with no end lines of its own.
+
+    The runs' configs train together for ``steps`` steps (their own, where fewer) in a scratch directory, on one
+    torch thread, with evaluation episodes at their budget's density (the reduced budget's 10 every 5,000 steps:
+    one episode per run in a 500-step probe), timed as a run's own ``wall_s``: from the group's first step to the
+    end of its evaluation, the data's loading and the networks' making left out. Early policies end some episodes
+    sooner than trained ones (hopper, walker2d), so the evaluations' share comes out a little short; a deadline's
+    margin (:data:`UNTIL_MARGIN`) covers that. For a deadline on a CPU new to the records (session 31: every
+    estimate from the other CPUs was 2x short there, and two stacks of 4 IQL runs were admitted that would have
+    ended an hour and a half after the session)."""
+    import tempfile
+
+    import torch
+
+    from znsac.results import atomic_write_text
+    from znsac.train import cpu_label, train_many
+
+    if not runs:
+        raise ConfigError("runs: a rate probe needs at least one run")
+    c0 = runs[0].config
+    steps = max(1, min(steps, c0.steps))
+    evals = -(-c0.steps // c0.eval_every) if c0.eval_every else 1  # a run evaluates at its last step too
+    episodes = max(1, round(steps * c0.eval_episodes * evals / c0.steps))
+    fields = {"steps": steps, "eval_every": 0, "eval_episodes": episodes, "final_evals": 1,
+              "checkpoint_every": 0, "log_every": 0, "diagnostics_every": 0}
+    configs = [Config.from_dict({**r.config.to_dict(), **fields}) for r in runs]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with tempfile.TemporaryDirectory(prefix="znsac-probe-") as tmp:
+            records = train_many(configs, [Path(tmp) / f"run{k}" for k in range(len(runs))], progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    walls = [float((rec.done or {}).get("wall_s", 0.0)) for rec in records]
+    if not all(w > 0 for w in walls) or any(rec.status != "done" for rec in records):
+        raise RuntimeError(f"the probe of {runs[0].name} and {len(runs) - 1} more did not finish")
+    rate = max(walls) / (steps * len(runs))  # one process, one core: core-s per run-step
+    line = {"time": _now(), "cpu": cpu_label(), "config": c0.to_dict(), "group_size": len(runs), "steps": steps,
+            "eval_episodes": episodes, "runs": [r.name for r in runs], "core_s_per_step": rate}
+    path = Path(root) / PROBES_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    old = path.read_text() if path.exists() else ""
+    atomic_write_text(path, old + json.dumps(line, sort_keys=True) + "\n")
+    return rate
 
 
 def _with_task_factors(rates: Mapping[tuple, float]) -> dict[RateKey, float]:
@@ -664,7 +749,11 @@ def grid_table(budgets: Sequence[str] = tuple(BUDGETS), rates: Mapping[tuple, fl
 
 def read_attempts(run_dir: str | os.PathLike) -> list[dict]:
     """The lines of a run's attempt log (a torn last line, from a kill mid-write, is ignored)."""
-    path = Path(run_dir) / ATTEMPTS_FILE
+    return _read_jsonl(Path(run_dir) / ATTEMPTS_FILE)
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    """A file's JSON lines, none where it does not exist (a torn last line is ignored)."""
     if not path.exists():
         return []
     out = []
@@ -856,7 +945,7 @@ def run_group(payload: dict) -> list[dict]:
     run's failure: returns one outcome per run (``name``, ``status``: done, diverged, skipped (done
     before), busy (another process holds it), failed; ``error``)."""
     from znsac import results
-    from znsac.train import cpu_model, train_many
+    from znsac.train import cpu_label, train_many
 
     runs = payload["runs"]
     attempt = int(payload.get("attempt", 1))
@@ -880,7 +969,7 @@ def run_group(payload: dict) -> list[dict]:
             return [outcomes[r["name"]] for r in runs]
         attempt_id = uuid.uuid4().hex[:12]
         from_steps = {r["name"]: checkpoint_step(r["out"]) for r in todo}
-        host, pid, machine = socket.gethostname(), os.getpid(), cpu_model()
+        host, pid, machine = socket.gethostname(), os.getpid(), cpu_label()
         for r in todo:
             _append_attempt(Path(r["out"]), {
                 "event": "start", "id": attempt_id, "attempt": attempt, "time": _now(), "host": host, "pid": pid,
@@ -1284,6 +1373,7 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
 
     if until is not None:
         fixed_rates = rates
+        probed: list[str] = []  # the CPU probed in this sweep (once, whatever came of it)
 
         def admit(group: Group) -> tuple[Group | None, Group | None]:
             # the runs another sweep took since this one began are left to it, so that they do not leave
@@ -1298,9 +1388,20 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
             # measured again at every start: a group that ended in this sweep (the first on a CPU new to
             # the records, say) sets the speed of the next
             if fixed_rates is None:
-                from znsac.train import cpu_model
+                from znsac.train import cpu_label
 
-                rates = measured_rates({r.out.parents[2] for r in todo}, cpu=cpu_model())
+                here, roots = cpu_label(), {r.out.parents[2] for r in todo}
+                if not probed and not cpu_measured(roots, here):  # no speed of its own: measured, not guessed
+                    probed.append(here)
+                    log(f"znsac sweep: no speed measured on this CPU ({here}) in the records: a probe of the "
+                        f"stack of {len(group.runs)}, {min(PROBE_STEPS, group.runs[0].config.steps)} steps")
+                    try:
+                        rate = probe_rate(group.runs, group.runs[0].out.parents[2])
+                        log(f"znsac sweep: the probe: {rate * 1000:.1f} ms per run-step")
+                    except Exception as err:  # noqa: BLE001 -- the estimate falls back on the other CPUs'
+                        log(f"znsac sweep: the probe failed ({type(err).__name__}: {err}); the other CPUs' "
+                            "speeds decide")
+                rates = measured_rates(roots, cpu=here)
             else:
                 rates = fixed_rates
 

@@ -80,6 +80,15 @@ def cpu_model(cpuinfo: str | None = None) -> str:
     return _cpuinfo_field("model name", cpuinfo)
 
 
+def cpu_label(cpuinfo: str | None = None) -> str:
+    """The CPU as the sweep's attempt logs name it (an end line's ``cpu``) and its speed estimates go by: the model
+    name with ``cpu family`` and ``model`` (``/proc/cpuinfo``, or ``cpuinfo``'s text), "AMD EPYC (family 23, model
+    1)". The name alone does not tell CPUs apart: session 31's AMD EPYC of family 23 and model 1 trained IQL at about
+    0.033 core-seconds per run-step, where the model 49 of sessions 28-30, also "AMD EPYC", took 0.013-0.019."""
+    family, model = _cpuinfo_field("cpu family", cpuinfo), _cpuinfo_field("model\t", cpuinfo)
+    return f"{cpu_model(cpuinfo)} (family {family}, model {model})"
+
+
 def cpu_vendor(cpuinfo: str | None = None) -> str:
     """The CPU's vendor (``AuthenticAMD``, ``GenuineIntel``; ``/proc/cpuinfo`` or ``cpuinfo``'s text), "unknown"
     where none is given."""
