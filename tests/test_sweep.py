@@ -556,24 +556,27 @@ def test_until_measures_the_speed_again_before_each_start(tmp_path, data_dir, mo
 
 
 def test_until_on_a_cpu_new_to_the_records_probes_it_once_before_the_first_start(tmp_path, data_dir, monkeypatch):
-    """No speed measured on this CPU: the first stack is probed (trained briefly in a scratch directory), the
-    probe recorded under its label, and the deadline decided at the measured speed (here: nothing fits).
-    A second sweep finds the probe and does not probe again."""
-    runs = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-random", algos="td3_bc", seeds="0,1",
+    """No speed measured on this CPU: the first stack is probed (trained briefly in a scratch directory) and the
+    probe recorded under the CPU's label, where the deadline's estimates then find it. A later sweep on the same
+    results root finds the probe and does not probe again."""
+    runs = sweep.expand("table1", "smoke", tmp_path, datasets="hopper-random", algos="td3_bc", seeds="0-3",
                         data_dir=data_dir, overrides={"hidden": 32, "batch_size": 64, "steps": 60, "eval_every": 0})
-    monkeypatch.setattr("znsac.train.cpu_label", lambda cpuinfo=None: "test CPU (family 0, model 0)")
+    label = "test CPU (family 0, model 0)"
+    monkeypatch.setattr("znsac.train.cpu_label", lambda cpuinfo=None: label)
     logs = []
-    report = sweep.run_sweep(runs, workers=1, group_size=2, until=time.time() + 0.5, log=logs.append)
-    assert sorted(report.deferred) == sorted(r.name for r in runs) and report.done == []
-    assert all(not r.out.joinpath(results.DONE_FILE).exists() for r in runs)  # the probe trained elsewhere
+    report = sweep.run_sweep(runs[:2], workers=1, group_size=2, until=time.time() + 3600, log=logs.append)
+    assert sorted(report.done) == sorted(r.name for r in runs[:2])
     (line,) = sweep._read_jsonl(tmp_path / sweep.PROBES_FILE)
-    assert line["cpu"] == "test CPU (family 0, model 0)" and line["group_size"] == 2 and line["steps"] == 60
-    assert line["eval_episodes"] == 2 and line["core_s_per_step"] > 0  # the smoke budget's 2 at the end and line["config"]["algo"] == "td3_bc"
-    assert any("no speed measured on this CPU (test CPU (family 0, model 0))" in m for m in logs)
+    assert line["cpu"] == label and line["group_size"] == 2 and line["steps"] == 60
+    assert line["eval_episodes"] == 2 and line["core_s_per_step"] > 0  # the smoke budget's 2 at the end
+    assert line["config"]["algo"] == "td3_bc" and line["runs"] == [r.name for r in runs[:2]]
+    assert any(f"no speed measured on this CPU ({label})" in m for m in logs)
+    assert not any(p.name.startswith("znsac-probe-") for p in tmp_path.iterdir())
     key = sweep._rate_key(runs[0].config.to_dict())
-    assert sweep.measured_rates(tmp_path, cpu="test CPU (family 0, model 0)")[key] == line["core_s_per_step"]
+    assert sweep.measured_rates(tmp_path, cpu=label)[key] == line["core_s_per_step"]
     logs.clear()
-    sweep.run_sweep(runs, workers=1, group_size=2, until=time.time() + 0.5, log=logs.append)
+    report = sweep.run_sweep(runs[2:], workers=1, group_size=2, until=time.time() + 3600, log=logs.append)
+    assert sorted(report.done) == sorted(r.name for r in runs[2:])
     assert not any("probe" in m for m in logs) and len(sweep._read_jsonl(tmp_path / sweep.PROBES_FILE)) == 1
 
 

@@ -423,8 +423,8 @@ RECENT_END_LINES = 12
 UNTIL_MARGIN = 1.2
 #: A results root's rate probes (:func:`probe_rate`), one JSON line each.
 PROBES_FILE = "rate_probes.jsonl"
-#: Steps of a rate probe: a stack of 4 IQL runs takes about a minute on the slowest CPU seen (0.033 core-s per
-#: run-step), and its rate comes within a few per cent of the runs' own.
+#: How many steps a rate probe trains (about a minute for a stack of 4 IQL runs on the slowest CPU seen, at 0.033
+#: core-seconds per run-step).
 PROBE_STEPS = 500
 
 
