@@ -633,8 +633,7 @@ def cpu_measured(roots: str | os.PathLike | Iterable[str | os.PathLike], cpu: st
     return bool(by_cpu.get(cpu) or probes.get(cpu))
 
 
-def probe_rate(runs: Sequence[RunSpec], root: str | os.PathLike, steps: int = PROBE_STEPS,
-               log: Callable[[str], None] = print) -> float:
+def probe_rate(runs: Sequence[RunSpec], root: str | os.PathLike, steps: int = PROBE_STEPS) -> float:
     """Core-seconds per run-step of ``runs`` stacked in one process here, measured, and recorded in ``root``'s
     :data:`PROBES_FILE` under this CPU's label (``train.cpu_label``), where :func:`measured_rates` reads it for
     a CPU with no end lines of its own.
@@ -1373,7 +1372,7 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
 
     if until is not None:
         fixed_rates = rates
-        probed: list[str] = []  # the CPU probed in this sweep (once, whatever came of it)
+        checked: list[str] = []  # this CPU, once its records were looked at (and it was probed where it needed)
 
         def admit(group: Group) -> tuple[Group | None, Group | None]:
             # the runs another sweep took since this one began are left to it, so that they do not leave
@@ -1391,8 +1390,8 @@ def run_sweep(runs: Sequence[RunSpec], *, backend: str = "local", workers: int |
                 from znsac.train import cpu_label
 
                 here, roots = cpu_label(), {r.out.parents[2] for r in todo}
-                if not probed and not cpu_measured(roots, here):  # no speed of its own: measured, not guessed
-                    probed.append(here)
+                if not checked and not checked.append(here) and not cpu_measured(roots, here):
+                    # no speed of its own: measured, not guessed (once a sweep, whatever comes of it)
                     log(f"znsac sweep: no speed measured on this CPU ({here}) in the records: a probe of the "
                         f"stack of {len(group.runs)}, {min(PROBE_STEPS, group.runs[0].config.steps)} steps")
                     try:
