@@ -521,6 +521,25 @@ def test_iql_update_matches_the_original_arithmetic():
         torch.testing.assert_close(m[name][0], ref, rtol=1e-5, atol=1e-6, msg=name)
 
 
+def test_iql_unlogged_update_trains_the_same_and_leaves_out_only_bc_mse():
+    cfg = small("iql", hidden=16, actor_lr=1e-2, value_lr=1e-2, critic_lr=1e-2, iql_log_std_min=-0.5)
+    logged, unlogged = (make_agent(cfg, OBS, ACT, [1, 2]) for _ in range(2))
+    for i in range(3):
+        batch = random_batch(2, b=16, seed=i)
+        m, u = logged.update(batch), unlogged.update(batch, logged=False)
+    assert set(m) == set(IQL_METRICS) and set(u) == set(IQL_METRICS) - {"bc_mse"}
+    assert all(torch.equal(m[name], u[name]) for name in u)
+    assert all(same(a, b) for a, b in zip(params(logged).values(), params(unlogged).values(), strict=True))
+    # both are of the policy after its step: its mean's squared distance from the data's actions, and
+    # its clamped log-std (near 0 after 3 Adam steps of 1e-2; set to -3, one more step leaves it clamped at -0.5)
+    with torch.no_grad():
+        mean = torch.tanh(logged.actor.net(batch.obs))
+        torch.testing.assert_close(m["bc_mse"], ((mean - batch.action) ** 2).mean((-2, -1)))
+        torch.testing.assert_close(m["policy_log_std"], logged.actor.log_std.clamp(-0.5, 2.0).mean(-1))
+        logged.actor.log_std.fill_(-3.0)
+    assert logged.update(random_batch(2, b=16, seed=9))["policy_log_std"].tolist() == pytest.approx([-0.5, -0.5])
+
+
 def test_bcq_update_matches_the_original_arithmetic():
     agent = make_agent(small("bcq", actor_lr=1e-2, critic_lr=1e-2, vae_lr=1e-2, bcq_n_target=3), OBS, ACT, [2])
     before = copy.deepcopy(agent)

@@ -111,6 +111,21 @@ def test_stacked_seeds_equal_separate_runs(hopper_random, tmp_path):
     assert not a.metrics["critic_loss"].equals(b.metrics["critic_loss"])  # the seeds really differ
 
 
+def test_iql_run_logs_bc_mse_at_every_logged_step(hopper_random, tmp_path, monkeypatch):
+    # the trainer asks for the metrics that cost a pass of their own (logged=True) at log and
+    # diagnostics steps only, and every row of metrics.csv has them
+    from znsac.agents import IQLAgent
+    calls, update = [], IQLAgent.update
+    monkeypatch.setattr(IQLAgent, "update", lambda self, batch, diagnostics=False, logged=True: calls.append(
+        logged) or update(self, batch, diagnostics=diagnostics, logged=logged))
+    cfg = small_config(hopper_random, algo="iql", steps=300, log_every=100, diagnostics_every=150, checkpoint_every=0)
+    train(cfg, tmp_path / "iql", progress=False)
+    assert [i + 1 for i, x in enumerate(calls) if x] == [100, 150, 200, 300]
+    rec = results.read_run(tmp_path / "iql")
+    assert list(rec.metrics["step"]) == [100, 150, 200, 300]
+    assert np.isfinite(rec.metrics["bc_mse"]).all() and (rec.metrics["bc_mse"] > 0).all()
+
+
 def test_stack_rejects_configs_that_differ(hopper_random, tmp_path):
     a = small_config(hopper_random, algo="znsac_bc")
     with pytest.raises(ConfigError, match="tau"):
@@ -124,8 +139,8 @@ def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(hopper_random, tmp
 
     real = agents.SACBCAgent.update
 
-    def update(self, batch, diagnostics=False):
-        m = real(self, batch, diagnostics)
+    def update(self, batch, diagnostics=False, logged=True):
+        m = real(self, batch, diagnostics, logged)
         if self.steps >= 250:
             m["critic_loss"] = m["critic_loss"] * float("nan")
         return m

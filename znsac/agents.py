@@ -113,7 +113,7 @@ DIAGNOSTICS = ("dq_da_abs_mean", "sign_agree_exact", "sign_agree_eq4", "pi_minus
                "pi_minus_a_std", "pi_minus_a_q10", "pi_minus_a_q50", "pi_minus_a_q90", "half_lam")
 #: The metrics an actor step produces (carried over to the updates without one).
 _ACTOR_METRICS = ("actor_loss", "bc_mse", "rl_weight", "q_pi_mean")
-#: Keys of the metrics every IQL update returns (see ``IQLAgent``).
+#: Keys of the metrics an IQL update returns (see ``IQLAgent``); ``logged=False`` leaves out ``bc_mse``.
 IQL_METRICS = ("critic_loss", "q_mean", "actor_loss", "value_loss", "v_mean", "adv_mean", "awr_weight_mean",
                "awr_weight_clipped", "actor_lr", "policy_log_std", "bc_mse", "actor_updated")
 #: Keys of the metrics every BCQ update returns (see ``BCQAgent``).
@@ -403,7 +403,13 @@ class Agent:
             g.set_state(state.cpu())
         self._actor_metrics = {n: t.to(self.device).clone() for n, t in d["actor_metrics"].items()}
 
-    def update(self, batch: Batch, diagnostics: bool = False) -> dict[str, Tensor]:
+    def update(self, batch: Batch, diagnostics: bool = False, logged: bool = True) -> dict[str, Tensor]:
+        """One training iteration on ``batch``; returns the metrics, each ``(K,)``.
+
+        ``diagnostics``: add the Section 4 quantities (``DIAGNOSTICS``) where the agent has them.
+        ``logged=False`` says the caller reads only ``znsac.train.WATCHED`` (and ``actor_updated``)
+        of this update, so an agent may leave out metrics that cost a network pass of their
+        own (IQL's ``bc_mse``); training is the same either way."""
         raise NotImplementedError
 
     def act(self, obs: Tensor, deterministic: bool = True) -> Tensor:
@@ -441,7 +447,7 @@ class TD3BCAgent(Agent):
         return {"actor": self.actor, "critic": self.critic, "actor_target": self.actor_target,
                 "critic_target": self.critic_target, "actor_opt": self.actor_opt, "critic_opt": self.critic_opt}
 
-    def update(self, batch: Batch, diagnostics: bool = False) -> dict[str, Tensor]:
+    def update(self, batch: Batch, diagnostics: bool = False, logged: bool = True) -> dict[str, Tensor]:
         """One TD3-BC iteration; see the class docstring. Returns ``METRICS`` (and ``DIAGNOSTICS``)."""
         self._check_batch(batch)
         cfg = self.config
@@ -557,7 +563,7 @@ class SACBCAgent(Agent):
             return torch.full((self.k,), self.config.alpha_init, device=self.device)
         return self.log_alpha.detach().exp()
 
-    def update(self, batch: Batch, diagnostics: bool = False) -> dict[str, Tensor]:
+    def update(self, batch: Batch, diagnostics: bool = False, logged: bool = True) -> dict[str, Tensor]:
         """One SAC-BC / ZNSAC-BC / SAC iteration; see the class docstring. Returns ``METRICS``,
         ``SAC_METRICS`` (and ``DIAGNOSTICS``)."""
         self._check_batch(batch)
@@ -662,7 +668,7 @@ class IQLAgent(Agent):
     advantages), ``awr_weight_mean``, ``awr_weight_clipped`` (fraction of weights at
     ``max_weight``), ``actor_loss``, ``actor_lr`` (the rate step 3 used), ``policy_log_std``
     (mean clamped log-std), ``bc_mse`` (mean squared distance of the policy's mean, after its
-    step, from the data action), ``actor_updated`` (1.0). ``diagnostics`` is accepted and ignored: the Section 4
+    step, from the data action; left out by ``update(..., logged=False)``), ``actor_updated`` (1.0). ``diagnostics`` is accepted and ignored: the Section 4
     diagnostics are of RL-BC actor losses, which IQL does not have.
     """
 
@@ -691,7 +697,7 @@ class IQLAgent(Agent):
             return cosine_lr(cfg.actor_lr, self.steps, cfg.steps)
         return cfg.actor_lr
 
-    def update(self, batch: Batch, diagnostics: bool = False) -> dict[str, Tensor]:
+    def update(self, batch: Batch, diagnostics: bool = False, logged: bool = True) -> dict[str, Tensor]:
         """One IQL iteration; see the class docstring. Returns ``IQL_METRICS``."""
         self._check_batch(batch)
         cfg = self.config
@@ -730,9 +736,7 @@ class IQLAgent(Agent):
         # Target critic (eq. 14), every step.
         soft_update(target=self._critic_target_params, source=self._critic_params, tau=cfg.tau)
 
-        with torch.no_grad(), self._precision():
-            mean, log_std = self.actor.distribution(batch.obs)
-        return {
+        metrics = {
             "critic_loss": loss_q.detach(),
             "q_mean": q.detach().mean((-2, -1)),
             "actor_loss": loss_a.detach(),
@@ -742,10 +746,14 @@ class IQLAgent(Agent):
             "awr_weight_mean": weights.mean(-1),
             "awr_weight_clipped": (weights >= cfg.max_weight).to(weights.dtype).mean(-1),
             "actor_lr": torch.full((self.k,), lr, device=self.device),
-            "policy_log_std": log_std.mean((-2, -1)),
-            "bc_mse": (mean - batch.action).pow(2).mean((-2, -1)),
+            "policy_log_std": self.actor.log_std.detach().clamp(self.actor.log_std_min, self.actor.log_std_max).mean(-1),
             "actor_updated": torch.ones(self.k, device=self.device),
         }
+        if logged:  # the actor's forward pass for bc_mse alone is ~6% of an IQL update
+            with torch.no_grad(), self._precision():
+                mean, _ = self.actor.distribution(batch.obs)
+            metrics["bc_mse"] = (mean - batch.action).pow(2).mean((-2, -1))
+        return metrics
 
     @torch.no_grad()
     def act(self, obs: Tensor, deterministic: bool = True) -> Tensor:
@@ -831,7 +839,7 @@ class BCQAgent(Agent):
         rep = torch.repeat_interleave(obs, n, dim=1)
         return rep, actor(rep, self.vae.decode(rep, generator=generators))
 
-    def update(self, batch: Batch, diagnostics: bool = False) -> dict[str, Tensor]:
+    def update(self, batch: Batch, diagnostics: bool = False, logged: bool = True) -> dict[str, Tensor]:
         """One BCQ iteration; see the class docstring. Returns ``BCQ_METRICS``."""
         self._check_batch(batch)
         cfg = self.config

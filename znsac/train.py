@@ -516,12 +516,12 @@ def _train_group(runs: list[_Run], datas: list[TrainingData], start: int, device
         while step < cfg.steps and any(active):
             step += 1
             diag = bool(cfg.diagnostics_every) and step % cfg.diagnostics_every == 0
-            metrics = agent.update(sampler.sample(), diagnostics=diag)
+            log = bool(cfg.log_every) and step % cfg.log_every == 0
+            metrics = agent.update(sampler.sample(), diagnostics=diag, logged=log or diag)
             finite = torch.stack([torch.isfinite(metrics[name]) for name in WATCHED], dim=1)
             if "actor_updated" in metrics:  # carried actor metrics are NaN before the first actor step
                 finite[:, WATCHED.index("actor_loss")] |= metrics["actor_updated"] == 0
             first_bad = torch.where((first_bad < 0) & ~finite, torch.full_like(first_bad, step), first_bad)
-            log = cfg.log_every and step % cfg.log_every == 0
             evaluate = (cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.steps
             ckpt = cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and step < cfg.steps
             if not (log or diag or evaluate or ckpt):
