@@ -325,6 +325,10 @@ class TestGaussianActor:
         obs = 50 * torch.randn(1, 9, OBS)
         mean, log_std = actor.distribution(obs)
         assert mean.abs().max() <= 2.0 and torch.equal(log_std, torch.full((1, 1, ACT), -5.0))
+        with torch.no_grad():
+            actor.log_std.copy_(torch.tensor([[3.0, 0.25]]))
+        assert torch.equal(actor.clamped_log_std(), torch.tensor([[2.0, 0.25]]))
+        assert torch.equal(actor.distribution(obs)[1], torch.tensor([[[2.0, 0.25]]]))
         assert torch.equal(actor(obs, deterministic=True), mean)
         assert actor(obs, generator=make_generators([3])).abs().max() <= 2.0
 

@@ -668,8 +668,9 @@ class IQLAgent(Agent):
     advantages), ``awr_weight_mean``, ``awr_weight_clipped`` (fraction of weights at
     ``max_weight``), ``actor_loss``, ``actor_lr`` (the rate step 3 used), ``policy_log_std``
     (mean clamped log-std), ``bc_mse`` (mean squared distance of the policy's mean, after its
-    step, from the data action; left out by ``update(..., logged=False)``), ``actor_updated`` (1.0). ``diagnostics`` is accepted and ignored: the Section 4
-    diagnostics are of RL-BC actor losses, which IQL does not have.
+    step, from the data action; left out by ``update(..., logged=False)``), ``actor_updated``
+    (1.0). ``diagnostics`` is accepted and ignored: the Section 4 diagnostics are of RL-BC actor
+    losses, which IQL does not have.
     """
 
     def __init__(self, config: Config, obs_dim: int, act_dim: int, seeds: Sequence[int], device, rho, max_action):
@@ -746,7 +747,7 @@ class IQLAgent(Agent):
             "awr_weight_mean": weights.mean(-1),
             "awr_weight_clipped": (weights >= cfg.max_weight).to(weights.dtype).mean(-1),
             "actor_lr": torch.full((self.k,), lr, device=self.device),
-            "policy_log_std": self.actor.log_std.detach().clamp(self.actor.log_std_min, self.actor.log_std_max).mean(-1),
+            "policy_log_std": self.actor.clamped_log_std().detach().mean(-1),
             "actor_updated": torch.ones(self.k, device=self.device),
         }
         if logged:  # the actor's forward pass for bc_mse alone is ~6% of an IQL update

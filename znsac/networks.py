@@ -237,10 +237,14 @@ class GaussianActor(nn.Module):
         self.net = StackedMLP(generators, [obs_dim, *hidden, act_dim])
         self.log_std = nn.Parameter(torch.zeros(len(generators), act_dim, device=generators[0].device))
 
+    def clamped_log_std(self) -> torch.Tensor:
+        """The log-std parameter clamped to ``[log_std_min, log_std_max]``, ``(K, A)``."""
+        return self.log_std.clamp(self.log_std_min, self.log_std_max)
+
     def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean ``(K, B, A)`` and clamped log-std ``(K, 1, A)``."""
         mean = self.max_action * torch.tanh(self.net(obs))
-        return mean, self.log_std.clamp(self.log_std_min, self.log_std_max).unsqueeze(1)
+        return mean, self.clamped_log_std().unsqueeze(1)
 
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``log pi(action | obs)``, ``(K, B)``."""
