@@ -648,7 +648,8 @@ def stage_finished(dirs: Sequence[Path] = (REPO / "data" / "results", REPO / "da
     git work tree ``repo``, and return those runs' directories. A run still training (no ``done.json``) is left
     out, and so are the files ``.gitignore`` names (checkpoints, sweep locks): what a session commits at its end
     is then whole run records only. A directory of ``dirs`` that does not exist is skipped. Each directory's rate
-    probes (``sweep.PROBES_FILE``, the deadline's measure of a new CPU) are added too."""
+    probes (``sweep.PROBES_FILE``, the deadline's measure of a new CPU) are added too, and so is an untracked grid
+    manifest (``sweep.MANIFEST_FILE``) beside a finished run: a new grid's first record comes with its list."""
     from znsac import results, sweep
 
     dirs = [Path(d) for d in dirs if Path(d).is_dir()]
@@ -659,6 +660,8 @@ def stage_finished(dirs: Sequence[Path] = (REPO / "data" / "results", REPO / "da
     files = [repo / f for f in listed.split("\0") if f]
     runs = sorted({f.parent for f in files if (f.parent / results.DONE_FILE).is_file()})
     staged = [str(f.relative_to(repo)) for f in files if f.parent in runs]
+    parents = {r.parent for r in runs}
+    staged += [str(f.relative_to(repo)) for f in files if f.name == sweep.MANIFEST_FILE and f.parent in parents]
     for i in range(0, len(staged), 200):  # a bounded command line
         subprocess.run(["git", "add", "--", *staged[i:i + 200]], cwd=repo, check=True)
     probes = [str((d / sweep.PROBES_FILE).relative_to(repo)) for d in dirs if (d / sweep.PROBES_FILE).is_file()]

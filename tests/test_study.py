@@ -763,12 +763,17 @@ def test_stage_adds_the_files_of_finished_runs_only(pipeline, tmp_path):
         return d
 
     done, training = run("a__seed0", True), run("a__seed1", False)
+    (repo / "results" / "table1" / "reduced" / "sweep.json").write_text('{"runs": {}}\n')  # the new grid's list
+    (repo / "results" / "rho_sweep" / "reduced").mkdir(parents=True)
+    (repo / "results" / "rho_sweep" / "reduced" / "sweep.json").write_text('{"runs": {}}\n')  # no run finished
     assert pipeline.stage_finished([repo / "results", repo / "absent"], repo) == [done]
     staged = git("diff", "--cached", "--name-only").split()
-    assert staged == [f"results/table1/reduced/a__seed0/{f}" for f in (results.CONFIG_FILE, results.DONE_FILE)]
+    assert staged == [f"results/table1/reduced/a__seed0/{f}" for f in (results.CONFIG_FILE, results.DONE_FILE)] \
+        + ["results/table1/reduced/sweep.json"]
     git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "runs")
     assert pipeline.stage_finished([repo / "results"], repo) == []  # committed: nothing new
-    assert git("status", "--short", "results").split() == ["??", "results/table1/reduced/a__seed1/"]
+    assert git("status", "--short", "results").split() == ["??", "results/rho_sweep/", "??",
+                                                            "results/table1/reduced/a__seed1/"]
     assert training.is_dir()
     (repo / "results" / "rate_probes.jsonl").write_text('{"core_s_per_step": 0.03}\n')  # a new CPU's probe
     assert pipeline.stage_finished([repo / "results"], repo) == []
