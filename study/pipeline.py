@@ -50,7 +50,9 @@ first line with runs left goes next: a line whose datasets appear later (the dat
 place in the order, and the file may be edited while the queue runs. On a machine that re-makes the datasets
 sampled in the native arithmetic (an AVX-512 Xeon), every line's part on those comes first (``_native_first``):
 no other machine can train it. When every line with runs left waits
-for a dataset, the queue polls every ``POLL_S`` seconds; it ends when no line has runs left. A sweep that
+for a dataset, the queue polls every ``POLL_S`` seconds; it ends when no line has runs left, or when the
+datasets they wait for are all ones this machine refuses to make (``_makeable``: an AMD EPYC and the native
+medium, expert and medium-expert), since no data job here will make them. A sweep that
 ends with runs of its line still unfinished (a failed run) is not tried again by the same queue process.
 With ``ZNSAC_UNTIL`` set (``+170m`` or an ISO time, UTC: ``znsac.sweep.parse_until``, read once at the
 start) every sweep gets ``--until``: it starts only the stacks expected to finish by then and defers the
@@ -534,7 +536,7 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
         if until is not None and time.time() >= until:
             say("queue stopped: past ZNSAC_UNTIL")
             return
-        todo, waiting = None, []
+        todo, waiting, awaited = None, [], {}
         for line_grid, patterns, algos in _read_queue(path):
             key = (line_grid, patterns, tuple(algos))
             grid = grid_here(line_grid, native)
@@ -547,10 +549,15 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
                 break
             if missing:
                 waiting.append(f"{grid} {patterns} ({', '.join(missing)})")
+                awaited.update(dict.fromkeys(missing))
         if todo is None:
             if not waiting:
                 say("queue done: no line has runs left" if until is None or not tried
                     else "queue done: no line has runs left that fit before ZNSAC_UNTIL")
+                return
+            if not _makeable(list(awaited)):  # no data job here makes them: waiting would idle the core for good
+                say("queue done: the lines with runs left wait only for datasets this machine does not make "
+                    f"({', '.join(awaited)}; see the data chapter)")
                 return
             tried_one = False
             for name in _makeable(_not_made(queue_datasets(path, native))) if make_data else []:
@@ -648,8 +655,9 @@ def stage_finished(dirs: Sequence[Path] = (REPO / "data" / "results", REPO / "da
     git work tree ``repo``, and return those runs' directories. A run still training (no ``done.json``) is left
     out, and so are the files ``.gitignore`` names (checkpoints, sweep locks): what a session commits at its end
     is then whole run records only. A directory of ``dirs`` that does not exist is skipped. Each directory's rate
-    probes (``sweep.PROBES_FILE``, the deadline's measure of a new CPU) are added too, and so is an untracked grid
-    manifest (``sweep.MANIFEST_FILE``) beside a finished run: a new grid's first record comes with its list."""
+    probes (``sweep.PROBES_FILE``, the deadline's measure of a new CPU) are added too, and so is the grid manifest
+    (``sweep.MANIFEST_FILE``) beside a finished run, untracked or changed: a new grid's first record comes with
+    its list, and a run a later sweep added to a committed grid comes with the list that names it."""
     from znsac import results, sweep
 
     dirs = [Path(d) for d in dirs if Path(d).is_dir()]
@@ -660,14 +668,16 @@ def stage_finished(dirs: Sequence[Path] = (REPO / "data" / "results", REPO / "da
     files = [repo / f for f in listed.split("\0") if f]
     runs = sorted({f.parent for f in files if (f.parent / results.DONE_FILE).is_file()})
     staged = [str(f.relative_to(repo)) for f in files if f.parent in runs]
-    parents = {r.parent for r in runs}
-    staged += [str(f.relative_to(repo)) for f in files if f.name == sweep.MANIFEST_FILE and f.parent in parents]
+    n_run_files = len(staged)
+    manifests = sorted({r.parent / sweep.MANIFEST_FILE for r in runs})  # new, or changed since committed
+    staged += [str(m.relative_to(repo)) for m in manifests if m.is_file()]
     for i in range(0, len(staged), 200):  # a bounded command line
         subprocess.run(["git", "add", "--", *staged[i:i + 200]], cwd=repo, check=True)
     probes = [str((d / sweep.PROBES_FILE).relative_to(repo)) for d in dirs if (d / sweep.PROBES_FILE).is_file()]
     if probes:
         subprocess.run(["git", "add", "--", *probes], cwd=repo, check=True)
-    say(f"stage: {len(staged)} files of {len(runs)} finished runs added" if runs else "stage: no finished run to add")
+    say(f"stage: {n_run_files} files of {len(runs)} finished runs added, with their grids' manifests" if runs
+        else "stage: no finished run to add")
     return runs
 
 

@@ -298,6 +298,31 @@ def test_a_queue_that_makes_data_makes_the_next_dataset_rather_than_wait(pipelin
     assert tries == ["znsac-walker2d-medium-v5"]
 
 
+def test_a_queue_whose_lines_wait_only_for_datasets_refused_here_ends_rather_than_idle(pipeline, monkeypatch,
+                                                                                      tmp_path):
+    """Session 33's AMD EPYC: once its lines on made datasets were done, the queue polled for the native
+    walker2d-medium, which no data job there makes, and held a core idle; a dataset still makeable is waited for."""
+    q = tmp_path / "queue.txt"
+    q.write_text("table1 walker2d-medium td3_bc\ntable1 hopper-medium td3_bc\n")
+    made = {"walker2d-medium": False, "hopper-medium": True}
+    left = {("table1", "walker2d-medium"): 3, ("table1", "hopper-medium"): 3, ("table1", "hopper-random"): 3}
+    calls, sleeps = fake_study(pipeline, monkeypatch, made, left)
+    monkeypatch.setattr(generate, "refused_here", lambda manifest=None: [{"dataset": "znsac-walker2d-expert-v5",
+                                                                          "path": str(tmp_path / "x.json")}])
+    monkeypatch.setattr(generate, "dataset_arithmetic", lambda name: "native")
+    said = []
+    monkeypatch.setattr(pipeline, "say", said.append)
+    pipeline.queue(q)
+    assert calls == [("table1", ("hopper-medium",))] and sleeps == []
+    assert said[-1] == ("queue done: the lines with runs left wait only for datasets this machine does not make "
+                        "(walker2d-medium; see the data chapter)")
+    # a line that also waits for hopper-random, which this machine makes: the queue waits, then runs both
+    q.write_text("table1 walker2d-medium td3_bc\ntable1 hopper-* td3_bc\n")
+    made["hopper-random"] = False
+    pipeline.queue(q)
+    assert len(sleeps) == 2 and calls[1:] == [("table1", ("walker2d-medium",)), ("table1", ("hopper-medium", "hopper-random"))]
+
+
 def test_a_machine_that_refused_a_native_sampled_dataset_before_does_not_try_one_again(pipeline, monkeypatch, tmp_path):
     """A committed reproduction record of a refusal on a machine like this one (``generate.refused_here``) stands
     for the first try: a fresh AMD EPYC spent 7 minutes on the native hopper-medium each session to learn it."""
@@ -370,13 +395,14 @@ def test_a_machine_that_does_not_reproduce_the_native_sampled_datasets_makes_the
     class Waited(Exception):
         pass
 
-    def sleep(s):  # only hopper-medium is left, and no one makes it: stop the test there
+    def sleep(s):  # a wait would be for ever: no job here makes hopper-medium
         raise Waited
 
     monkeypatch.setattr(fresh.time, "sleep", sleep)
-    with pytest.raises(Waited):
-        fresh.queue(q, make_data=True)
+    fresh.queue(q, make_data=True)  # only hopper-medium is left, and no one makes it: the queue ends
     assert tries == ["hopper-medium", "walker2d-random"] and calls == [("table1", ("walker2d-random",))]
+    assert said[-1] == ("queue done: the lines with runs left wait only for datasets this machine does not make "
+                        "(hopper-medium; see the data chapter)")
 
 
 def test_a_machine_that_refuses_a_random_dataset_makes_none_and_trains_on_none(pipeline, monkeypatch, tmp_path):
@@ -397,7 +423,7 @@ def test_a_machine_that_refuses_a_random_dataset_makes_none_and_trains_on_none(p
     assert pipeline.data_for_queue(tmp_path / "q.txt") == "refused"
     assert tries == ["znsac-hopper-random-v5"] and said[-2] == "no dataset is made here"
     assert said[-1] == "data stopped: this machine does not reproduce the committed datasets"
-    # the queue that would make the next dataset tries once, then waits like any other
+    # the queue that would make the next dataset does not try it again, and ends: nothing is made here
     q = tmp_path / "queue.txt"
     q.write_text("table1 hopper-random td3_bc\n")
     calls, sleeps = fake_study(pipeline, monkeypatch, {"hopper-random": False}, {("table1", "hopper-random"): 3})
@@ -407,13 +433,13 @@ def test_a_machine_that_refuses_a_random_dataset_makes_none_and_trains_on_none(p
     class Waited(Exception):
         pass
 
-    def sleep(s):  # the queue waits for a dataset no one will make: stop the test there
+    def sleep(s):  # a wait would be for ever: no job here makes a dataset
         raise Waited
 
     monkeypatch.setattr(pipeline.time, "sleep", sleep)
-    with pytest.raises(Waited):
-        pipeline.queue(q, make_data=True)
+    pipeline.queue(q, make_data=True)
     assert len(tries) == 1 and calls == []  # this process had learnt it: not tried again
+    assert said[-1].startswith("queue done: the lines with runs left wait only for datasets this machine does not")
     # any other DataError (a missing behaviour file, say) is no verdict on the machine: it is raised
     monkeypatch.setattr(generate, "make_dataset", lambda name, progress, _cache=None: (_ for _ in ()).throw(
         DataError("behaviour policy missing: data/behaviour/hopper/medium.npz not found")))
@@ -778,6 +804,14 @@ def test_stage_adds_the_files_of_finished_runs_only(pipeline, tmp_path):
     (repo / "results" / "rate_probes.jsonl").write_text('{"core_s_per_step": 0.03}\n')  # a new CPU's probe
     assert pipeline.stage_finished([repo / "results"], repo) == []
     assert git("diff", "--cached", "--name-only").split() == ["results/rate_probes.jsonl"]
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "probe")
+    results.atomic_write_json(training / results.DONE_FILE, {"status": "done"})  # the run a later sweep added
+    (repo / "results" / "table1" / "reduced" / "sweep.json").write_text('{"runs": {"a__seed1": {}}}\n')
+    (repo / "results" / "rho_sweep" / "reduced" / "sweep.json").write_text('{"runs": {"b": {}}}\n')
+    assert pipeline.stage_finished([repo / "results"], repo) == [training]
+    assert git("diff", "--cached", "--name-only").split() == \
+        [f"results/table1/reduced/a__seed1/{f}" for f in (results.CONFIG_FILE, results.DONE_FILE)] \
+        + ["results/table1/reduced/sweep.json"]  # the committed list, changed: staged with its new run
 
 
 def test_convert_remakes_a_tasks_three_sampled_kinds_portable_at_once_then_supersedes(pipeline, monkeypatch, tmp_path):
