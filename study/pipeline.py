@@ -61,7 +61,8 @@ bf16 (``znsac.train.native_bf16``: bf16 is emulated there, slower than fp32) a b
 grid and a ``bf16_check`` line is skipped (``grid_here``). On an AMD CPU the sweeps preload
 ``study/mkl_intel_cpu.c`` (``mkl_intel_path``; ``ZNSAC_MKL_INTEL_PATH=0`` turns it off), so that torch's MKL
 runs its Intel kernels there (``sweep_env``; ``study/run.sh sweep`` takes it too); each run's attempt log records
-the preload. The data job never preloads it.
+the preload. The data commands (``data``, ``queue --data-first``) preload it only on an AMD CPU with AVX-512
+(``data_preload``): there it re-makes the native datasets, which it refuses without it.
 """
 
 from __future__ import annotations
@@ -266,6 +267,12 @@ def mkl_intel_path(cpuinfo: str | None = None, lib_dir: Path | None = None) -> s
     return str(lib)
 
 
+def _preloaded(preload: str, env: dict[str, str]) -> dict[str, str]:
+    """``env`` with ``preload`` ahead of its ``LD_PRELOAD`` (not twice: a queue that runs under it already)."""
+    rest = [p for p in env.get("LD_PRELOAD", "").split(":") if p and p != preload]
+    return {**env, "LD_PRELOAD": ":".join([preload, *rest])}
+
+
 def sweep_env() -> dict[str, str]:
     """The environment a sweep runs in: this process's, with ``mkl_intel_path`` ahead of its ``LD_PRELOAD``
     where there is one (said, one line). The queue's sweeps and ``study/run.sh sweep`` (``pipeline.py preload``)
@@ -273,9 +280,35 @@ def sweep_env() -> dict[str, str]:
     env = dict(os.environ)
     preload = mkl_intel_path()
     if preload:
-        env["LD_PRELOAD"] = ":".join(p for p in (preload, env.get("LD_PRELOAD")) if p)
+        env = _preloaded(preload, env)
         say(f"the sweeps preload {preload}: MKL's Intel kernels on this AMD CPU ({MKL_INTEL_CPU_C.name})")
     return env
+
+
+def data_preload(cpuinfo: str | None = None) -> str | None:
+    """The library a data command runs under (``LD_PRELOAD``): ``mkl_intel_path`` on an AMD CPU with AVX-512
+    (``avx512f`` among ``train.cpu_flags``), None elsewhere. There MKL's Intel kernels are those of the AVX-512
+    Xeons that sampled the committed native datasets: on the AMD EPYC of session 35 (family 26, model 2) the native
+    walker2d-medium was re-made bit for bit under the preload and refused without it, as hopper-medium-expert was
+    (the reproduction records of both). On an AMD EPYC without AVX-512 the preload changed the native arrays
+    without making them the Xeons' (session 14), so the data job runs there without it, as before."""
+    from znsac import train
+
+    if "avx512f" not in train.cpu_flags(cpuinfo):
+        return None
+    return mkl_intel_path(cpuinfo)
+
+
+def _exec_under_data_preload(argv: list[str]) -> None:
+    """Run this command (``argv``) again under ``data_preload`` where this process does not have it (the preload
+    takes effect only at a process's start); returns, and the command runs as it is, elsewhere. The re-made datasets'
+    reproduction records then carry the preload (``generate.arithmetic_environment``), and so a later machine like
+    this one reads the records made under the same preload."""
+    preload = data_preload()
+    if preload is None or preload in os.environ.get("LD_PRELOAD", "").split(":"):
+        return
+    say(f"the data job preloads {preload}: MKL's Intel kernels on this AMD CPU with AVX-512 ({MKL_INTEL_CPU_C.name})")
+    os.execve(sys.executable, [sys.executable, str(Path(__file__).resolve()), *argv], _preloaded(preload, dict(os.environ)))
 
 
 def _named(grid: str, pattern_list: str) -> list[str]:
@@ -683,6 +716,8 @@ def stage_finished(dirs: Sequence[Path] = (REPO / "data" / "results", REPO / "da
 
 def main(argv: list[str]) -> None:
     """The command line (the module docstring): ``argv`` without the program name."""
+    if argv[:1] == ["data"] or (argv[:1] == ["queue"] and "--data-first" in argv):
+        _exec_under_data_preload(argv)
     if len(argv) in (2, 3) and argv[:2] == ["data", "--queue"]:
         data_for_queue(Path(argv[2]) if len(argv) == 3 else REPO / "study" / "queue.txt")
     elif len(argv) >= 2 and argv[0] == "data":

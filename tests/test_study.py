@@ -734,6 +734,55 @@ def test_pipeline_preload_prints_the_ld_preload_a_sweep_gets_and_says_why_on_std
     assert capsys.readouterr() == ("\n", "")  # no preload: an empty line, nothing said
 
 
+def test_the_data_job_preloads_mkl_intel_path_only_on_an_amd_cpu_with_avx512(real_mkl_intel_path, monkeypatch):
+    """Session 35's AMD EPYC (family 26, model 2) re-made the native walker2d-medium under the preload and refused
+    it without; an EPYC without AVX-512 does not re-make them either way (session 14): its data job stays as it was."""
+    mod, said = real_mkl_intel_path
+    seen = []
+    monkeypatch.setattr(mod, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: seen.append(cpuinfo) or "/lib/m.so")
+    assert mod.data_preload(AMD + "flags\t: fpu avx2 avx512f avx512_bf16\n") == "/lib/m.so"
+    assert mod.data_preload(AMD + "flags\t: fpu avx2\n") is None and len(seen) == 1
+    # on an Intel CPU mkl_intel_path says None itself, whatever the flags
+    monkeypatch.setattr(mod, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: None)
+    assert mod.data_preload("vendor_id\t: GenuineIntel\nflags\t: avx512f\n") is None
+
+
+def test_a_data_command_runs_again_under_the_data_preload_once_and_a_sweep_gets_it_once(pipeline, monkeypatch,
+                                                                                        tmp_path):
+    class Execd(Exception):
+        pass
+
+    execs, ran = [], []
+
+    def execve(path, args, env):
+        execs.append((path, args, env))
+        raise Execd
+
+    monkeypatch.setattr(pipeline.os, "execve", execve)
+    monkeypatch.setattr(pipeline, "data_preload", lambda cpuinfo=None: "/lib/mkl_intel_cpu.so")
+    monkeypatch.setattr(pipeline, "data_for_queue", lambda path, until=None: ran.append("data") or "made")
+    monkeypatch.setattr(pipeline, "queue", lambda path, until=None, make_data=False: ran.append(("queue", make_data)))
+    monkeypatch.delenv("ZNSAC_UNTIL", raising=False)
+    monkeypatch.setenv("LD_PRELOAD", "/lib/other.so")
+    with pytest.raises(Execd):
+        pipeline.main(["queue", "--data-first"])
+    (path, args, env), = execs
+    assert args[1:] == [str(REPO / "study" / "pipeline.py"), "queue", "--data-first"] and path == args[0]
+    assert env["LD_PRELOAD"] == "/lib/mkl_intel_cpu.so:/lib/other.so" and ran == []
+    # the command run again has it: it runs, and its sweeps get the library once, not twice
+    monkeypatch.setenv("LD_PRELOAD", env["LD_PRELOAD"])
+    pipeline.main(["queue", "--data-first"])
+    assert ran == ["data", ("queue", True)] and len(execs) == 1
+    monkeypatch.setattr(pipeline, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: "/lib/mkl_intel_cpu.so")
+    assert pipeline.sweep_env()["LD_PRELOAD"] == "/lib/mkl_intel_cpu.so:/lib/other.so"
+    # a plain queue (no data) is not run again; nor is anything where there is no data preload
+    monkeypatch.delenv("LD_PRELOAD")
+    pipeline.main(["queue"])
+    monkeypatch.setattr(pipeline, "data_preload", lambda cpuinfo=None: None)
+    pipeline.main(["data", "--queue"])
+    assert len(execs) == 1 and ran[2:] == [("queue", False), "data"]
+
+
 def test_supersede_moves_the_runs_on_arrays_the_manifest_no_longer_holds_and_nothing_else(pipeline, tmp_path):
     """The conversion of a dataset to another recipe: its old runs leave data/results, the others stay."""
     import json
