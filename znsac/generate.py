@@ -84,7 +84,8 @@ SAMPLED_KINDS = ("medium", "medium-expert", "expert")
 #: How the forward pass of a sampled kind is computed, a recipe field (``arithmetic`` in a dataset's metadata and
 #: manifest entry). ``"native"``: this process's torch as it is, MKL and ATen picking their code by CPU; what
 #: the AVX-512 Xeons of sessions 1-9 made the committed datasets with (their entries carry no ``arithmetic``),
-#: and what no other CPU reproduces (``_other_draw_refusal``). ``"portable"``: the lanes run in processes started
+#: and what only a CPU running MKL's AVX-512 code reproduces (``_other_draw_refusal``; an AMD EPYC with AVX-512
+#: under MKL's Intel kernels, session 35: ``study/pipeline.py``'s ``data_preload``). ``"portable"``: the lanes run in processes started
 #: with ``PORTABLE_ENV``: MKL's conditional numerical reproducibility (``MKL_CBWR=COMPATIBLE``, one thread: the
 #: same results on every x86-64 CPU, by Intel's documentation) and ATen's kernels without vector extensions.
 #: On the AMD EPYC of session 14 (hopper medium policy, 19,839 samples) the portable arrays were the same
@@ -1702,7 +1703,7 @@ def refused_here(manifest: str | os.PathLike = DEFAULT_MANIFEST) -> list[dict[st
 def reproduced_here(manifest: str | os.PathLike = DEFAULT_MANIFEST) -> list[dict[str, Any]]:
     """The records of re-makings on a machine like this one that reproduced their dataset's arrays
     (``_records_here``): where one is of a dataset ``sampled_natively``, this machine trains on those, which
-    not every CPU re-makes (the AMD EPYCs of sessions 10-20 re-made none)."""
+    not every CPU re-makes (the AMD EPYCs of sessions 10-20, without AVX-512, re-made none)."""
     return _records_here(manifest, reproduced=True)
 
 
