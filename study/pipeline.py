@@ -704,11 +704,9 @@ def stage_finished(dirs: Sequence[Path] = (REPO / "data" / "results", REPO / "da
     n_run_files = len(staged)
     manifests = sorted({r.parent / sweep.MANIFEST_FILE for r in runs})  # new, or changed since committed
     staged += [str(m.relative_to(repo)) for m in manifests if m.is_file()]
+    staged += [str((d / sweep.PROBES_FILE).relative_to(repo)) for d in dirs if (d / sweep.PROBES_FILE).is_file()]
     for i in range(0, len(staged), 200):  # a bounded command line
         subprocess.run(["git", "add", "--", *staged[i:i + 200]], cwd=repo, check=True)
-    probes = [str((d / sweep.PROBES_FILE).relative_to(repo)) for d in dirs if (d / sweep.PROBES_FILE).is_file()]
-    if probes:
-        subprocess.run(["git", "add", "--", *probes], cwd=repo, check=True)
     say(f"stage: {n_run_files} files of {len(runs)} finished runs added, with their grids' manifests" if runs
         else "stage: no finished run to add")
     return runs
