@@ -61,8 +61,9 @@ bf16 (``znsac.train.native_bf16``: bf16 is emulated there, slower than fp32) a b
 grid and a ``bf16_check`` line is skipped (``grid_here``). On an AMD CPU the sweeps preload
 ``study/mkl_intel_cpu.c`` (``mkl_intel_path``; ``ZNSAC_MKL_INTEL_PATH=0`` turns it off), so that torch's MKL
 runs its Intel kernels there (``sweep_env``; ``study/run.sh sweep`` takes it too); each run's attempt log records
-the preload. The data commands (``data``, ``queue --data-first``) preload it only on an AMD CPU with AVX-512
-(``data_preload``): there it re-makes the native datasets, which it refuses without it.
+the preload. The data commands (``data``, ``queue``) preload it only on an AMD CPU with AVX-512 (``data_preload``):
+there it re-makes the native datasets, which it refuses without it, and a queue's native lines go first only where
+the records made under it are read (``_native_first``).
 """
 
 from __future__ import annotations
@@ -714,7 +715,7 @@ def stage_finished(dirs: Sequence[Path] = (REPO / "data" / "results", REPO / "da
 
 def main(argv: list[str]) -> None:
     """The command line (the module docstring): ``argv`` without the program name."""
-    if argv[:1] == ["data"] or (argv[:1] == ["queue"] and "--data-first" in argv):
+    if argv[:1] in (["data"], ["queue"]):  # a plain queue too: it reads the records made under the preload
         _exec_under_data_preload(argv)
     if len(argv) in (2, 3) and argv[:2] == ["data", "--queue"]:
         data_for_queue(Path(argv[2]) if len(argv) == 3 else REPO / "study" / "queue.txt")

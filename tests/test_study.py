@@ -775,12 +775,16 @@ def test_a_data_command_runs_again_under_the_data_preload_once_and_a_sweep_gets_
     assert ran == ["data", ("queue", True)] and len(execs) == 1
     monkeypatch.setattr(pipeline, "mkl_intel_path", lambda cpuinfo=None, lib_dir=None: "/lib/mkl_intel_cpu.so")
     assert pipeline.sweep_env()["LD_PRELOAD"] == "/lib/mkl_intel_cpu.so:/lib/other.so"
-    # a plain queue (no data) is not run again; nor is anything where there is no data preload
+    # a plain queue is run again too: its native lines go first only under the records made with the preload
     monkeypatch.delenv("LD_PRELOAD")
-    pipeline.main(["queue"])
+    with pytest.raises(Execd):
+        pipeline.main(["queue"])
+    assert execs[1][1][2:] == ["queue"] and execs[1][2]["LD_PRELOAD"] == "/lib/mkl_intel_cpu.so"
+    # where there is no data preload, nothing is run again
     monkeypatch.setattr(pipeline, "data_preload", lambda cpuinfo=None: None)
     pipeline.main(["data", "--queue"])
-    assert len(execs) == 1 and ran[2:] == [("queue", False), "data"]
+    pipeline.main(["queue"])
+    assert len(execs) == 2 and ran[2:] == ["data", ("queue", False)]
 
 
 def test_supersede_moves_the_runs_on_arrays_the_manifest_no_longer_holds_and_nothing_else(pipeline, tmp_path):
