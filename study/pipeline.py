@@ -308,7 +308,7 @@ def _exec_under_data_preload(argv: list[str]) -> None:
     preload = data_preload()
     if preload is None or preload in os.environ.get("LD_PRELOAD", "").split(":"):
         return
-    say(f"the data job preloads {preload}: MKL's Intel kernels on this AMD CPU with AVX-512 ({MKL_INTEL_CPU_C.name})")
+    say(f"{argv[0]} runs again under {preload}: MKL's Intel kernels on this AMD CPU with AVX-512 ({MKL_INTEL_CPU_C.name})")
     os.execve(sys.executable, [sys.executable, str(Path(__file__).resolve()), *argv], _preloaded(preload, dict(os.environ)))
 
 
