@@ -774,6 +774,32 @@ def test_a_bf16_row_outside_the_fp32_range_keeps_that_algorithm_in_fp32(tmp_path
     assert len(study) == 9 and {book.run_precision(r) for r in study} == {"fp32"}
 
 
+def test_study_progress_costs_the_runs_left_on_one_cpu_and_each_cpu_apart(tmp_path):
+    """Two CPUs timed TD3-BC at 0.002 and 0.006 core-s a step: the progress table is at the one timed most, and each
+    CPU's row costs the same runs left at its own speed (a pooled median would move with whichever ran last)."""
+    from znsac import sweep
+
+    for seed, cpu, rate in ((0, "A", 0.002), (1, "A", 0.002), (2, "B", 0.006)):
+        (spec,) = sweep.expand("table1", "reduced", tmp_path, datasets="hopper-medium", algos="td3_bc", seeds=str(seed))
+        spec.out.mkdir(parents=True)
+        results.atomic_write_json(spec.out / results.CONFIG_FILE, {"config": spec.config.to_dict(), "meta": {}})
+        results.atomic_write_json(spec.out / results.DONE_FILE, {"status": "done", "steps": spec.config.steps})
+        (spec.out / sweep.ATTEMPTS_FILE).write_text(json.dumps(
+            {"event": "end", "status": "done", "core_s_per_step": rate, "steps_trained": 100_000, "cpu": cpu,
+             "group_size": 1, "time": f"2026-12-0{seed + 1}T00:00:00+0000"}) + "\n")
+    assert sweep.timed_cpus(tmp_path) == {"A": 2, "B": 1} and book.reference_cpu(tmp_path) == "A"
+    col = "CPU-hours left (estimate)"
+    default, on_a, on_b = (book.study_progress(tmp_path, cpu=c) for c in (None, "A", "B"))
+    assert default.attrs["cpu"] == "A" and default[col].tolist() == on_a[col].tolist()
+    # Table 1's 57 TD3-BC runs left cost 0.004 core-s a step more on B; its SAC-BC and ZNSAC-BC runs the same
+    step_s = 100_000 / 3600
+    assert on_b[col][0] - on_a[col][0] == pytest.approx(57 * 0.004 * step_s)
+    by_cpu = book.hours_left_by_cpu(tmp_path).set_index("CPU")
+    assert by_cpu["attempts timed"].to_dict() == {"A": 2, "B": 1}
+    assert by_cpu.loc["A", col] == pytest.approx(on_a[col].sum()) and by_cpu.loc["B", col] == pytest.approx(on_b[col].sum())
+    assert book.reference_cpu(tmp_path / "none") is None and book.hours_left_by_cpu(tmp_path / "none").empty
+
+
 def test_study_progress_counts_bf16_twins_of_algorithms_that_passed(tmp_path):
     from znsac import sweep
 

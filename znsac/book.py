@@ -1107,26 +1107,69 @@ def _read_as_finished(run, entries: dict) -> bool:
     return not _on_other_draw(stored["config"], stored.get("meta", {}), entries)
 
 
-def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str = "reduced") -> pd.DataFrame:
+def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str = "reduced",
+                   cpu: str | None = None) -> pd.DataFrame:
     """How far each part of the study is: per part, the runs it needs (``znsac.sweep.expand``), how
     many are finished (in their own directory or, shared, in another grid's; or as the bf16 twin of
     the grid ``<grid>_bf16`` for an algorithm whose bf16 side-by-side has passed, as the pages read
     them; not on another draw: ``_read_as_finished``), how many of those are bf16, how many
     datasets have all their runs, and the CPU-hours the
-    runs left would take at the measured speeds (``sweep.core_s_per_step``; at bf16's where the grid
+    runs left would take at one CPU's measured speeds (``sweep.core_s_per_step``; at bf16's where the grid
     has a bf16 twin and the algorithm passed, as ``study/queue.txt`` then runs them), and how many of
     those hours are on datasets sampled in the native arithmetic (``generate.sampled_natively``): only a
     CPU that re-makes those datasets can train them (the data chapter). Counts files only: nothing is
-    trained."""
+    trained.
+
+    The CPU is ``cpu`` (a label, ``train.cpu_label``), else the one the records timed most (``reference_cpu``),
+    named in the frame's ``attrs["cpu"]``: the CPUs of the study differ up to 8x in speed, so an estimate pooled
+    over them moved with whichever CPU ran last (session 35: the baselines from 140 to 179 hours with no baseline
+    run added, as a slow CPU's IQL lines became the latest). :func:`hours_left_by_cpu` gives every CPU's."""
     from znsac import sweep
-    from znsac.generate import manifest_datasets, sampled_natively
 
     root = repo_path(results_dir)
-    rates = sweep.measured_rates(root) if root.exists() else {}
+    cpu = cpu or reference_cpu(root)
+    left = _study_left(root, budget)
+    rates = sweep.measured_rates(root, cpu=cpu) if root.exists() else {}
+    frame = pd.DataFrame([{**row, **_hours_left(runs, rates)} for row, runs in left])
+    frame.attrs["cpu"] = cpu
+    return frame
+
+
+def reference_cpu(results_dir: str | os.PathLike = DEFAULT_RESULTS) -> str | None:
+    """The CPU label (``train.cpu_label``) with the most finished attempts timed under ``results_dir``
+    (``sweep.timed_cpus``; the earliest such, on a tie), or ``None`` where none has one."""
+    from znsac import sweep
+
+    counts = sweep.timed_cpus(repo_path(results_dir))
+    return max(counts, key=counts.get) if counts else None
+
+
+def hours_left_by_cpu(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str = "reduced") -> pd.DataFrame:
+    """The study's runs left (``study_progress``'s, over all its parts) costed at each CPU's measured speeds
+    (``sweep.measured_rates`` with its label), one row per CPU that the records timed: the attempts timed on it,
+    the core-hours left, and of them those on the native datasets, which only some CPUs can train (the data
+    chapter's reproduction table says which)."""
+    from znsac import sweep
+
+    root = repo_path(results_dir)
+    runs = [r for _, part in _study_left(root, budget) for r in part]
+    rows = []
+    for cpu, n in sweep.timed_cpus(root).items():
+        hours = _hours_left(runs, sweep.measured_rates(root, cpu=cpu))
+        rows.append({"CPU": cpu, "attempts timed": n, **hours})
+    return pd.DataFrame(rows, columns=["CPU", "attempts timed", "CPU-hours left (estimate)",
+                                       "of them on native datasets"])
+
+
+def _study_left(root: Path, budget: str) -> list[tuple[dict, list]]:
+    """Per part of ``STUDY_PARTS``: its row of counts (``study_progress``'s first columns), and its runs left
+    (``sweep.RunSpec``s; a bf16 twin in place of the fp32 run where its algorithm passed)."""
+    from znsac import sweep
+    from znsac.generate import manifest_datasets
+
     passed = bf16_passed(root) if root.exists() else set()
     entries = manifest_datasets(MANIFEST)
-    native = functools.cache(lambda dataset: sampled_natively(dataset, MANIFEST))
-    rows = []
+    out = []
     for part, grid, algos in STUDY_PARTS:
         runs = sweep.expand(grid, budget, root, algos=algos)
         done = [r for r in runs if _read_as_finished(r, entries)]
@@ -1142,14 +1185,23 @@ def study_progress(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: str
         per_ds: dict[str, list[bool]] = {}
         for r in runs:
             per_ds.setdefault(r.dataset, []).append(r.name in finished)
-        left_s = [(r.dataset, sweep.core_s_per_step(twins.get(r.name, r).config, rates)[0] * r.config.steps)
-                  for r in runs if r.name not in finished]
-        rows.append({"part": part, "grid": grid, "runs": len(runs), "finished": len(finished),
+        out.append(({"part": part, "grid": grid, "runs": len(runs), "finished": len(finished),
                      "of them bf16": in_bf16,
-                     "datasets complete": f"{sum(all(v) for v in per_ds.values())} of {len(per_ds)}",
-                     "CPU-hours left (estimate)": sum(s for _, s in left_s) / 3600,
-                     "of them on native datasets": sum(s for d, s in left_s if native(d)) / 3600})
-    return pd.DataFrame(rows)
+                     "datasets complete": f"{sum(all(v) for v in per_ds.values())} of {len(per_ds)}"},
+                    [twins.get(r.name, r) for r in runs if r.name not in finished]))
+    return out
+
+
+def _hours_left(runs: Sequence, rates: dict) -> dict[str, float]:
+    """The core-hours of ``runs`` (``sweep.RunSpec``s) at ``rates`` (``sweep.core_s_per_step``), all and those on
+    the native datasets (``generate.sampled_natively``)."""
+    from znsac import sweep
+    from znsac.generate import sampled_natively
+
+    native = functools.cache(lambda dataset: sampled_natively(dataset, MANIFEST))
+    left_s = [(r.dataset, sweep.core_s_per_step(r.config, rates)[0] * r.config.steps) for r in runs]
+    return {"CPU-hours left (estimate)": sum(s for _, s in left_s) / 3600,
+            "of them on native datasets": sum(s for d, s in left_s if native(d)) / 3600}
 
 
 #: Runs trained on other draws of our datasets (``generate.other_draw``), kept apart from the study's.

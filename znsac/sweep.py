@@ -633,6 +633,13 @@ def cpu_measured(roots: str | os.PathLike | Iterable[str | os.PathLike], cpu: st
     return bool(by_cpu.get(cpu) or probes.get(cpu))
 
 
+def timed_cpus(roots: str | os.PathLike | Iterable[str | os.PathLike]) -> dict[str, int]:
+    """The CPU labels (``train.cpu_label``) of the finished attempts timed under ``roots`` (end lines long enough to
+    count, :func:`measured_rates`), each with how many, in the order first met; lines without a CPU are left out."""
+    by_cpu, _ = _rate_lines(roots)
+    return {c: sum(len(v) for k, v in keys.items() if k.is_pooled) for c, keys in by_cpu.items() if c is not None}
+
+
 def probe_rate(runs: Sequence[RunSpec], root: str | os.PathLike, steps: int = PROBE_STEPS) -> float:
     """Core-seconds per run-step of ``runs`` stacked in one process here, measured, and recorded in ``root``'s
     :data:`PROBES_FILE` under this CPU's label (``train.cpu_label``), where :func:`measured_rates` reads it for
