@@ -794,6 +794,7 @@ def test_study_progress_costs_the_runs_left_on_one_cpu_and_each_cpu_apart(tmp_pa
     # Table 1's 57 TD3-BC runs left cost 0.004 core-s a step more on B; its SAC-BC and ZNSAC-BC runs the same
     step_s = 100_000 / 3600
     assert on_b[col][0] - on_a[col][0] == pytest.approx(57 * 0.004 * step_s)
+    assert sweep.measured_rates_by_cpu(tmp_path) == {c: sweep.measured_rates(tmp_path, cpu=c) for c in "AB"}
     by_cpu = book.hours_left_by_cpu(tmp_path).set_index("CPU")
     assert by_cpu["attempts timed"].to_dict() == {"A": 2, "B": 1}
     assert by_cpu.loc["A", col] == pytest.approx(on_a[col].sum()) and by_cpu.loc["B", col] == pytest.approx(on_b[col].sum())

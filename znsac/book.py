@@ -1153,10 +1153,9 @@ def hours_left_by_cpu(results_dir: str | os.PathLike = DEFAULT_RESULTS, budget: 
 
     root = repo_path(results_dir)
     runs = [r for _, part in _study_left(root, budget) for r in part]
-    rows = []
-    for cpu, n in sweep.timed_cpus(root).items():
-        hours = _hours_left(runs, sweep.measured_rates(root, cpu=cpu))
-        rows.append({"CPU": cpu, "attempts timed": n, **hours})
+    rates = sweep.measured_rates_by_cpu(root)
+    rows = [{"CPU": cpu, "attempts timed": n, **_hours_left(runs, rates[cpu])}
+            for cpu, n in sweep.timed_cpus(root).items()]
     return pd.DataFrame(rows, columns=["CPU", "attempts timed", "CPU-hours left (estimate)",
                                        "of them on native datasets"])
 

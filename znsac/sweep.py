@@ -555,9 +555,19 @@ def measured_rates(roots: str | os.PathLike | Iterable[str | os.PathLike],
     6-run stack on a new AMD EPYC at 2 hours; it ran at 26 ms, 4.4 hours. The slowest estimate is no bound
     either (session 31's EPYC ran at twice every other CPU's), so a deadline's sweep probes a CPU new to the
     records before its first start (:func:`run_sweep`)."""
+    return _rates_from(*_rate_lines(roots, pooled=cpu is None), cpu)
+
+
+def measured_rates_by_cpu(roots: str | os.PathLike | Iterable[str | os.PathLike]) -> dict[str, dict[RateKey, float]]:
+    """``measured_rates(roots, cpu=c)`` for every CPU ``c`` of :func:`timed_cpus`, the records read once."""
+    lines = _rate_lines(roots)
+    return {c: _rates_from(*lines, c) for c in _timed(lines[0])}
+
+
+def _rates_from(by_cpu: dict, probes: dict, cpu: str | None) -> dict[RateKey, float]:
+    """:func:`measured_rates` from the speeds :func:`_rate_lines` read."""
     import statistics
 
-    by_cpu, probes = _rate_lines(roots, pooled=cpu is None)
     # each key's latest RECENT_END_LINES (a line without a time counts as the oldest)
     by_cpu, probes = ({c: {k: [r for _, r in sorted(v)[-RECENT_END_LINES:]] for k, v in keys.items()}
                        for c, keys in lines.items()} for lines in (by_cpu, probes))
@@ -636,7 +646,11 @@ def cpu_measured(roots: str | os.PathLike | Iterable[str | os.PathLike], cpu: st
 def timed_cpus(roots: str | os.PathLike | Iterable[str | os.PathLike]) -> dict[str, int]:
     """The CPU labels (``train.cpu_label``) of the finished attempts timed under ``roots`` (end lines long enough to
     count, :func:`measured_rates`), each with how many, in the order first met; lines without a CPU are left out."""
-    by_cpu, _ = _rate_lines(roots)
+    return _timed(_rate_lines(roots)[0])
+
+
+def _timed(by_cpu: dict) -> dict[str, int]:
+    """:func:`timed_cpus` from the end lines :func:`_rate_lines` read."""
     return {c: sum(len(v) for k, v in keys.items() if k.is_pooled) for c, keys in by_cpu.items() if c is not None}
 
 
