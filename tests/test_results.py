@@ -125,6 +125,13 @@ class TestTable1:
         lo, hi = results.bootstrap_ci(v)
         assert 1.0 <= lo < 5.0 < hi <= 9.0
 
+    def test_bootstrap_ci_of_three_seeds_is_their_range(self):
+        # 3 values: a resample of one value three times has probability 1/27 > 2.5%, so the 95%
+        # percentile interval's ends are the smallest and largest value; with 5 values (1/3125) it is not
+        assert results.bootstrap_ci(np.array([12.8, 17.0, 5.8])) == (5.8, 17.0)
+        lo, hi = results.bootstrap_ci(np.array([5.8, 12.8, 17.0, 9.0, 11.0]))
+        assert 5.8 < lo < hi < 17.0
+
 
 def test_read_run_needs_config(tmp_path):
     with pytest.raises(RunError, match="not a run directory"):

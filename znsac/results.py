@@ -319,7 +319,8 @@ def bootstrap_ci(values: np.ndarray, confidence: float = 0.95, n_boot: int = 10_
                  seed: int = 0) -> tuple[float, float]:
     """Percentile bootstrap confidence interval of the mean of ``values`` (fixed seed: reproducible).
 
-    With one value the interval is that value; with none, NaN.
+    With one value the interval is that value; with none, NaN. With three values at 95% it is their
+    range, min to max: a resample that repeats one value three times has probability 1/27 > 2.5%.
     """
     values = np.asarray(values, dtype=float)
     if len(values) == 0:
