@@ -581,9 +581,10 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
             if left:
                 todo = (grid, made, algos, key)
                 break
-            if missing:
-                waiting.append(f"{grid} {patterns} ({', '.join(missing)})")
-                awaited.update(dict.fromkeys(missing))
+            wanted = [d for d in missing if _runs_left(grid, [d], algos)]  # (one whose runs are all done: none)
+            if wanted:
+                waiting.append(f"{grid} {patterns} ({', '.join(wanted)})")
+                awaited.update(dict.fromkeys(wanted))
         if todo is None:
             if not waiting:
                 say("queue done: no line has runs left" if until is None or not tried

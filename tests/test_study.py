@@ -298,6 +298,25 @@ def test_a_queue_that_makes_data_makes_the_next_dataset_rather_than_wait(pipelin
     assert tries == ["znsac-walker2d-medium-v5"]
 
 
+def test_a_queue_does_not_wait_for_a_dataset_whose_runs_are_all_finished(pipeline, monkeypatch, tmp_path):
+    """Session 44's fresh Zen 3: once its runs that fit were done, the queue waited (till ZNSAC_UNTIL) for the
+    datasets of lines finished long before (hopper-medium's), which no data job had reason to make."""
+    q = tmp_path / "queue.txt"
+    q.write_text("table1 hopper-medium td3_bc\ntable1 walker2d-random td3_bc\n")
+    made = {"hopper-medium": False, "walker2d-random": True}
+    left = {("table1", "hopper-medium"): 0, ("table1", "walker2d-random"): 3}
+    calls, sleeps = fake_study(pipeline, monkeypatch, made, left)
+    said = []
+    monkeypatch.setattr(pipeline, "say", said.append)
+    pipeline.queue(q)
+    assert calls == [("table1", ("walker2d-random",))] and sleeps == []
+    assert said[-1] == "queue done: no line has runs left"
+    # with a run left on hopper-medium, the queue waits for it (the fake sleep makes it), then trains it
+    left[("table1", "hopper-medium")] = 3
+    pipeline.queue(q)
+    assert len(sleeps) == 2 and calls[1:] == [("table1", ("hopper-medium",))]
+
+
 def test_a_queue_whose_lines_wait_only_for_datasets_refused_here_ends_rather_than_idle(pipeline, monkeypatch,
                                                                                       tmp_path):
     """Session 33's AMD EPYC: once its lines on made datasets were done, the queue polled for the native
