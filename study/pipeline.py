@@ -577,11 +577,11 @@ def queue(path: Path, until: float | None = None, make_data: bool = False) -> No
             if key in tried or grid is None:
                 continue
             made, missing = _made_and_missing(grid, patterns)
-            left = _runs_left(grid, made, algos)
-            if left:
+            by_dataset = _left_by_dataset(grid, made + missing, algos)  # (one sweep.expand for the line)
+            if any(by_dataset[d] for d in made):
                 todo = (grid, made, algos, key)
                 break
-            wanted = [d for d in missing if _runs_left(grid, [d], algos)]  # (one whose runs are all done: none)
+            wanted = [d for d in missing if by_dataset[d]]  # (one whose runs are all done: none)
             if wanted:
                 waiting.append(f"{grid} {patterns} ({', '.join(wanted)})")
                 awaited.update(dict.fromkeys(wanted))

@@ -34,8 +34,8 @@ def fake_study(mod, monkeypatch, made: dict[str, bool], left: dict[tuple, int], 
         names = [n for n in made if any(n.startswith(p.rstrip("*")) for p in patterns.split(","))]
         return [n for n in names if made[n]], [n for n in names if not made[n]]
 
-    def runs_left(grid, datasets, algos):
-        return sum(left.get((grid, d), 0) for d in datasets)
+    def left_by_dataset(grid, datasets, algos):
+        return {d: left.get((grid, d), 0) for d in datasets}
 
     def call(cmd, **kw):
         grid, datasets = cmd[2], cmd[cmd.index("--datasets") + 1].split(",")
@@ -51,7 +51,7 @@ def fake_study(mod, monkeypatch, made: dict[str, bool], left: dict[tuple, int], 
                 made[n] = True
 
     monkeypatch.setattr(mod, "_made_and_missing", made_and_missing)
-    monkeypatch.setattr(mod, "_runs_left", runs_left)
+    monkeypatch.setattr(mod, "_left_by_dataset", left_by_dataset)  # (``_runs_left`` sums it)
     monkeypatch.setattr(mod.subprocess, "call", call)
     monkeypatch.setattr(mod.time, "sleep", sleep)
     return calls, sleeps
